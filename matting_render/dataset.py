@@ -4,13 +4,15 @@ Work unit: one image of a split. Its scene comes from `scene.sample_scene(cfg, .
 process can render any image and get the same result (shards, workers and resumed runs agree). Images are
 rendered in chunks (one Blender process for the RGB / data passes of a chunk, one for the mattes of all its
 instances), then written per image with atomic writers; the image's record `.parts/IMID.json` is written last and
-marks it done. Scene JSONs (`scene_gt.json` ...) are rebuilt from all records at the end of every run, atomically,
-so shards that share a folder merge, and a rerun with --resume renders only images without a record.
+marks it done. Scene JSONs (`scene_gt.json` ...) are rebuilt from all records at the end of every run, atomically and
+under a file lock, so shards that share a folder merge, and a rerun with --resume renders only images without a record.
 """
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import dataclasses
+import fcntl
 import json
 import math
 import os
@@ -213,8 +215,26 @@ def read_records(out, split: str) -> dict[int, dict]:
     return recs
 
 
+@contextlib.contextmanager
+def scene_json_lock(out):
+    """Exclusive flock on the dataset folder itself (no lock file left behind). Shards that finish together take
+    turns rebuilding the scene JSONs, so the last to write has read every record written before it; unlocked,
+    a stale read-then-write could land last."""
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)   # releases the lock
+
+
 def write_scene_jsons(out, cfg: DatasetConfig) -> dict[str, int]:
     """Rebuild every split's scene JSONs and test_targets_bop19.json from the per-image records."""
+    with scene_json_lock(out):
+        return _write_scene_jsons(out, cfg)
+
+
+def _write_scene_jsons(out, cfg: DatasetConfig) -> dict[str, int]:
     from .io import write_json
 
     counts, targets = {}, []
@@ -337,7 +357,8 @@ def parse_shard(value: str) -> tuple[int, int]:
 @click.option("--models-dir", type=click.Path(file_okay=False), default=None,
               help="Folder of CAD models (replaces the config's models_dir).")
 @click.option("--chunk", type=click.IntRange(min=1), default=None,
-              help="Images per Blender process (default: up to 16, so every worker gets work; a kill loses at most one chunk).")
+              help="Images per Blender process (default: up to 16, so every worker gets work; a kill loses at "
+                   "most one chunk).")
 def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk):
     """Render a BOP dataset of glass objects: RGB, depth, masks, xyz and the refractive matte (flow, rho)."""
     cfg = load_config(config, models_dir=models_dir)

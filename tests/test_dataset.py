@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -174,6 +175,34 @@ def test_killed_run_resumes_to_identical_dataset(dataset, tmp_path):
     for f in files:
         if f.endswith(".exr"):
             read_exr(out / f)   # raises on truncated files
+
+
+def test_scene_json_rebuild_waits_for_a_shard_holding_the_lock(tmp_path):
+    """Two shards finishing together: the rebuild that waits for the lock sees the record the other shard wrote
+    meanwhile, so the scene JSONs that land last are complete."""
+    from matting_render.config import load_config
+    from matting_render.dataset import part_path, scene_json_lock, Task, write_scene_jsons
+    from matting_render.io import write_json
+
+    cfg = load_config(REPO / "configs" / "demo.yaml")
+
+    def record(im_id):
+        write_json(part_path(tmp_path, Task("test", im_id)), {
+            "im_id": im_id, "scene_gt": [{"obj_id": 1}], "scene_gt_info": [{"visib_fract": 1.0}],
+            "scene_camera": {"cam_K": [1.0] * 9}, "scene_rfa": [{}]})
+
+    record(0)
+    with scene_json_lock(tmp_path):
+        waiting = threading.Thread(target=write_scene_jsons, args=(tmp_path, cfg))
+        waiting.start()
+        time.sleep(0.5)
+        assert waiting.is_alive()     # blocked by the other shard's lock
+        record(1)                     # the other shard's last image, written before it let go
+    waiting.join(10)
+    assert not waiting.is_alive()
+    assert set(json.loads((tmp_path / "test" / "000000" / "scene_gt.json").read_text())) == {"0", "1"}
+    assert [t["im_id"] for t in json.loads((tmp_path / "test_targets_bop19.json").read_text())] == [0, 1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["test", "test_targets_bop19.json"]   # no lock file
 
 
 @pytest.mark.parametrize("edit,needle", [
