@@ -8,6 +8,7 @@ config file and must exist.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,7 @@ class ObjectConfig:
     file: str | None = None             # CAD file (.obj/.ply); relative names are looked up in models_dir
     ior: float | None = None            # defaults to render.ior
     symmetries_discrete: list = field(default_factory=list)  # 4x4 row-major flattened (16 numbers), mm
+    symmetries_continuous: list | None = None  # BOP [{axis, offset mm}]; None: z axis for revolved stand-ins
 
 
 @dataclass(frozen=True)
@@ -190,7 +192,8 @@ def parse_config(data: dict, path="<config>") -> DatasetConfig:
             o = {"name": o}
         oc = _section(P, where, o, ObjectConfig, {
             "ior": lambda w, v: _num(P, w, v, float, 1.0),
-            "symmetries_discrete": lambda w, v: _symmetries(P, w, v)})
+            "symmetries_discrete": lambda w, v: _symmetries(P, w, v),
+            "symmetries_continuous": lambda w, v: _continuous_symmetries(P, w, v)})
         if not isinstance(oc.name, str) or not oc.name.replace("_", "").isalnum():
             raise InputError(path, f"{where}.name: expected a name like bottle_0, got {oc.name!r}")
         objects.append(oc)
@@ -279,6 +282,28 @@ def _symmetries(path, where, v):
         if len(flat) != 16:
             raise _err(path, where, "each symmetry must have 16 numbers (4x4 row-major)")
         out.append([_num(path, where, x) for x in flat])
+    return out
+
+
+def _continuous_symmetries(path, where, v):
+    """BOP's symmetries_continuous: [{axis: [x, y, z], offset: [x, y, z] mm (default 0)}]; axes are normalised."""
+    if not isinstance(v, list):
+        raise _err(path, where, "expected a list of {axis: [x, y, z], offset: [x, y, z]} (offset in mm)")
+    out = []
+    for i, s in enumerate(v):
+        w = f"{where}[{i}]"
+        if not isinstance(s, dict) or "axis" not in s or set(s) - {"axis", "offset"}:
+            raise _err(path, w, "expected {axis: [x, y, z]} with an optional offset: [x, y, z] (mm)")
+        vec = {}
+        for key in ("axis", "offset"):
+            val = s.get(key, [0, 0, 0])
+            if not isinstance(val, list) or len(val) != 3:
+                raise _err(path, f"{w}.{key}", f"expected 3 numbers, got {val!r}")
+            vec[key] = [_num(path, f"{w}.{key}", x) for x in val]
+        norm = math.sqrt(sum(x * x for x in vec["axis"]))
+        if norm == 0:
+            raise _err(path, f"{w}.axis", "must not be the zero vector")
+        out.append({"axis": [x / norm for x in vec["axis"]], "offset": vec["offset"]})
     return out
 
 

@@ -232,8 +232,11 @@ def build_models(cfg: DatasetConfig) -> list[Model]:
                                            f"(known: {', '.join(sorted(RECIPES))})") from None
             source = f"procedural:{recipe_of(o.name)}"
             check_watertight(mesh, f"<stand-in {o.name}>")
+        continuous = o.symmetries_continuous
+        if continuous is None:
+            continuous = Z_AXIS_SYMMETRY if revolved else []
         out.append(Model(i + 1, o.name, centre(mesh), source, float(ior),
-                         Z_AXIS_SYMMETRY if revolved else [], [list(map(float, s)) for s in o.symmetries_discrete]))
+                         continuous, [list(map(float, s)) for s in o.symmetries_discrete]))
     return out
 
 

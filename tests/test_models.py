@@ -72,6 +72,28 @@ def test_cad_units_and_declared_symmetry(tmp_path):
     assert np.isclose(info["1"]["diameter"], np.linalg.norm([100, 50, 20]))
 
 
+def test_declared_continuous_symmetry_reaches_models_info(tmp_path):
+    """A CAD glass declares its axis (normalised on read); a stand-in's default can be overridden."""
+    trimesh.creation.cylinder(radius=30, height=100).export(tmp_path / "glass.ply")
+    cfg = _demo_with([{"name": "glass_0", "file": "glass.ply",
+                       "symmetries_continuous": [{"axis": [0, 0, 2]}]},
+                      {"name": "bottle_0", "symmetries_continuous": []}], tmp_path)
+    models.write_models(cfg, tmp_path / "out")
+    info = __import__("json").loads((tmp_path / "out" / "models" / "models_info.json").read_text())
+    assert info["1"]["symmetries_continuous"] == [{"axis": [0.0, 0.0, 1.0], "offset": [0, 0, 0]}]
+    assert "symmetries_continuous" not in info["2"]
+
+
+@pytest.mark.parametrize("sym,needle", [([{"axis": [0, 0, 0]}], "axis: must not be the zero vector"),
+                                        ([{"axis": [0, 1]}], "axis: expected 3 numbers"),
+                                        ([{"offset": [0, 0, 0]}], "expected {axis: [x, y, z]}"),
+                                        ({"axis": [0, 0, 1]}, "expected a list")])
+def test_bad_continuous_symmetry_one_line(tmp_path, sym, needle):
+    with pytest.raises(InputError, match=r"objects\[0\]\.symmetries_continuous") as e:
+        _demo_with([{"name": "bottle_0", "symmetries_continuous": sym}], tmp_path)
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+
 def test_open_mesh_refused(tmp_path):
     box = trimesh.creation.box(extents=[10, 10, 10])
     open_box = trimesh.Trimesh(box.vertices, box.faces[:-2])
