@@ -28,6 +28,7 @@ class Matte:
     valid: np.ndarray
     rho: np.ndarray
     mask: np.ndarray
+    screen: ScreenMap | None = None   # the object-free screen map a photo was decoded with
 
     @classmethod
     def empty(cls, width: int, height: int) -> "Matte":
@@ -54,14 +55,11 @@ def decode_codes(pos: np.ndarray, neg: np.ndarray, signal: np.ndarray, min_contr
     return gray_decode(bits_to_int(diff > 0)), trusted
 
 
-def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions(),
-           mask: np.ndarray | None = None, rho: np.ndarray | None = None) -> Matte:
-    """Decode in-memory frames (file name -> roi-sized HxWx3 float image) described by a manifest."""
+def read_codes(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions()):
+    """Frames -> (code space, {"x", "y"}: texel index per roi pixel, trusted: every bit of both axes readable)."""
     cs = CodeSpace.from_dict(man["code"])
     if cs.kind != "gray":
         raise InputError(man.get("_path", "manifest.json"), f"decoder expects Gray codes, manifest says {cs.kind}")
-    W, H = int(man["width"]), int(man["height"])
-    x0, y0, x1, y1 = man["roi"]
     white = frames[man["white"]]
     black = frames[man["black"]] if man.get("black") else np.zeros_like(white)
 
@@ -85,15 +83,93 @@ def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = Decod
         sig = np.stack([signal[(axis, b)] for b in order])
         codes[axis], ok = decode_codes(pos, neg, sig, opts.min_contrast)
         trusted &= ok & (codes[axis] < n)
+    return cs, codes, trusted
+
+
+@dataclass
+class ScreenMap:
+    """Where each screen texel appears in the image without the object (real captures): a homography fitted to
+    the object-free decode, plus that decode itself (roi-sized) for the mask and rho."""
+
+    H: np.ndarray            # 3x3, texel index (column, row) -> image pixel (u, v)
+    rms_px: float            # residual of the fit over its inliers (texel quantisation included)
+    inlier_fraction: float
+    codes: dict              # {"x", "y"}: the reference's texel index per roi pixel
+    trusted: np.ndarray      # the reference saw a readable screen there
+    signal: np.ndarray       # white - black luminance of the reference
+
+    def to_image(self, cx: np.ndarray, cy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h = self.H
+        x, y = np.asarray(cx, np.float64), np.asarray(cy, np.float64)
+        w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+        return (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
+
+
+def fit_screen_map(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions()) -> ScreenMap:
+    """Decode object-free frames and fit texel -> pixel. A flat monitor seen by an undistorted camera is exactly a
+    homography; a poor fit (lens distortion, a curved or moving screen) is refused rather than used."""
+    import cv2
+
+    where = man.get("_path", "manifest.json")
+    cs, codes, trusted = read_codes(man, frames, opts)
+    x0, y0, x1, y1 = man["roi"]
     v, u = np.mgrid[y0:y1, x0:x1]
-    flow_roi = np.stack([cs.landing(codes["x"]) - u, cs.landing(codes["y"]) - v], -1).astype(np.float32)
+    idx = np.flatnonzero(trusted)
+    if len(idx) < 100:
+        raise InputError(where, f"reference: only {len(idx)} pixels see a readable screen (need 100)")
+    idx = idx[:: max(1, len(idx) // 200_000)]
+    src = np.stack([codes["x"].ravel()[idx], codes["y"].ravel()[idx]], -1).astype(np.float64)
+    dst = np.stack([u.ravel()[idx], v.ravel()[idx]], -1).astype(np.float64)
+    H, inl = cv2.findHomography(src, dst, cv2.RANSAC, 2.0, maxIters=4000, confidence=0.999)
+    if H is None:
+        raise InputError(where, "reference: no homography maps the screen texels to the image")
+    inl = inl.ravel().astype(bool)
+    tmp = ScreenMap(H, 0.0, float(inl.mean()), codes, trusted, np.zeros(0))
+    qx, qy = tmp.to_image(src[inl, 0], src[inl, 1])
+    rms = float(np.sqrt(np.mean((qx - dst[inl, 0]) ** 2 + (qy - dst[inl, 1]) ** 2)))
+    # Integer texels alone leave 0.41 texel rms (uniform +-0.5 per axis); allow half a pixel more.
+    scale = float(np.sqrt(abs(np.linalg.det(H[:2, :2] / H[2, 2]))))
+    if tmp.inlier_fraction < 0.9 or rms > 0.5 + 0.41 * scale:
+        raise InputError(where, f"reference: the screen is not one homography away from the image "
+                                f"(rms {rms:.2f} px, {100 * tmp.inlier_fraction:.0f} % inliers); undistort the "
+                                f"photos first and keep the camera and monitor still")
+    white = frames[man["white"]]
+    black = frames[man["black"]] if man.get("black") else np.zeros_like(white)
+    return ScreenMap(H, rms, tmp.inlier_fraction, codes, trusted, np.maximum((white - black) @ LUMA, 0.0))
+
+
+def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions(),
+           mask: np.ndarray | None = None, rho: np.ndarray | None = None,
+           reference: ScreenMap | None = None) -> Matte:
+    """Decode in-memory frames (file name -> roi-sized HxWx3 float image) described by a manifest.
+
+    Without `reference` the code space lies in image pixels (renders: docs/FORMATS.md, "Code space"). With one
+    (photos of a monitor), landing points go through the object-free screen map, the mask is where the code
+    differs from the reference's by 2 texels or more (or cannot be read), and pixels the reference could not
+    read are invalid."""
+    cs, codes, trusted = read_codes(man, frames, opts)
+    W, H = int(man["width"]), int(man["height"])
+    x0, y0, x1, y1 = man["roi"]
+    v, u = np.mgrid[y0:y1, x0:x1]
+    if reference is None:
+        qx, qy = cs.landing(codes["x"]), cs.landing(codes["y"])
+    else:
+        qx, qy = reference.to_image(codes["x"], codes["y"])
+    flow_roi = np.stack([qx - u, qy - v], -1).astype(np.float32)
 
     # Without a silhouette frame (photos), the object is where the code moved or could not be read.
     if mask is None:
-        mask = ~trusted | (np.abs(flow_roi) > 0.5 / cs.subpixel).any(-1)
+        if reference is None:
+            mask = ~trusted | (np.abs(flow_roi) > 0.5 / cs.subpixel).any(-1)
+        else:
+            moved = np.maximum(np.abs(codes["x"] - reference.codes["x"]), np.abs(codes["y"] - reference.codes["y"]))
+            mask = reference.trusted & (~trusted | (moved >= 2))
     mask = mask.astype(bool)
     valid_roi = np.where(mask, trusted, True)
+    if reference is not None:
+        valid_roi &= reference.trusted
     matte = Matte.empty(W, H)
+    matte.screen = reference
     matte.mask[y0:y1, x0:x1] = mask
     matte.valid[y0:y1, x0:x1] = valid_roi
     matte.flow[y0:y1, x0:x1] = np.where((mask & valid_roi)[..., None], flow_roi, 0.0)
@@ -127,8 +203,8 @@ def read_single(path: Path, shape) -> np.ndarray:
     return img @ LUMA
 
 
-def decode_folder(folder, opts: DecodeOptions = DecodeOptions()) -> Matte:
-    """Decode a frame folder (manifest.json + frames) into a full-image Matte."""
+def load_frame_folder(folder) -> tuple[dict, dict[str, np.ndarray], tuple[int, int]]:
+    """manifest.json (checked) and every frame it names, as roi-sized float images."""
     folder = Path(folder)
     man_path = folder / "manifest.json"
     if not man_path.is_file():
@@ -141,7 +217,24 @@ def decode_folder(folder, opts: DecodeOptions = DecodeOptions()) -> Matte:
     x0, y0, x1, y1 = man["roi"]
     shape = (y1 - y0, x1 - x0)
     names = [f["file"] for f in man["frames"]] + [man["white"]] + ([man["black"]] if man.get("black") else [])
-    frames = {n: read_frame(folder / n, shape) for n in names}
+    return man, {n: read_frame(folder / n, shape) for n in names}, shape
+
+
+def decode_folder(folder, opts: DecodeOptions = DecodeOptions(), reference=None) -> Matte:
+    """Decode a frame folder (manifest.json + frames) into a full-image Matte. `reference`: a folder of the same
+    patterns captured without the object (real photos; see docs/FORMATS.md, "Real captures")."""
+    folder = Path(folder)
+    man, frames, shape = load_frame_folder(folder)
+    screen = None
+    if reference is not None:
+        ref_man, ref_frames, _ = load_frame_folder(reference)
+        for key in ("width", "height", "roi"):
+            if ref_man[key] != man[key]:
+                raise InputError(ref_man["_path"], f"reference {key} {ref_man[key]} differs from {man['_path']}'s "
+                                                   f"{man[key]}")
+        if CodeSpace.from_dict(ref_man["code"]) != CodeSpace.from_dict(man["code"]):
+            raise InputError(ref_man["_path"], f"reference code space differs from {man['_path']}'s")
+        screen = fit_screen_map(ref_man, ref_frames, opts)
     mask = read_single(folder / man["mask"], shape) > 0.5 if man.get("mask") else None
     rho = None
     if man.get("rho"):
@@ -150,7 +243,10 @@ def decode_folder(folder, opts: DecodeOptions = DecodeOptions()) -> Matte:
             rho = rho / np.maximum(read_single(folder / man["rho_reference"], shape), 1e-6)
     elif man.get("rho_reference"):  # photos: the white capture over the object-free white capture
         rho = (frames[man["white"]] @ LUMA) / np.maximum(read_single(folder / man["rho_reference"], shape), 1e-6)
-    return decode(man, frames, opts, mask=mask, rho=rho)
+    elif screen is not None:        # photos with a reference capture: (white - black) over the reference's
+        black = frames[man["black"]] if man.get("black") else 0.0
+        rho = np.maximum((frames[man["white"]] - black) @ LUMA, 0.0) / np.maximum(screen.signal, 1e-6)
+    return decode(man, frames, opts, mask=mask, rho=rho, reference=screen)
 
 
 def write_matte(out, matte: Matte, previews: bool = True) -> list[Path]:
@@ -175,19 +271,26 @@ def write_matte(out, matte: Matte, previews: bool = True) -> list[Path]:
 @click.argument("frames_dir", type=click.Path(file_okay=False))
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None,
               help="Output folder (default: FRAMES_DIR/decoded).")
+@click.option("--reference", type=click.Path(file_okay=False), default=None,
+              help="Photos: the same patterns captured without the object (same camera and monitor, undistorted). "
+                   "Maps screen texels to image pixels, gives the mask and rho (white over the reference's white).")
 @click.option("--min-contrast", type=float, default=DecodeOptions.min_contrast, show_default=True,
               help="A bit is trusted when |P - inverse| >= this fraction of (white - black).")
 @click.option("--min-signal", type=float, default=DecodeOptions.min_signal, show_default=True,
               help="Pixels whose white - black is below this (unit scale) see no screen: invalid.")
-def decode_cmd(frames_dir, out, min_contrast, min_signal):
+def decode_cmd(frames_dir, out, reference, min_contrast, min_signal):
     """Decode a Gray-code frame folder (manifest.json + EXR/PNG/JPG frames) into flow.exr, rho.exr, mask.exr."""
     import time
 
     t0 = time.perf_counter()
-    matte = decode_folder(frames_dir, DecodeOptions(min_contrast, min_signal))
+    matte = decode_folder(frames_dir, DecodeOptions(min_contrast, min_signal), reference=reference)
     dt = time.perf_counter() - t0
     out = Path(out) if out else Path(frames_dir) / "decoded"
     write_matte(out, matte)
     m = matte.mask
-    click.echo(f"decoded in {dt:.2f} s: mask {int(m.sum())} px, valid {int((matte.valid & m).sum())} px "
+    ref = ""
+    if matte.screen is not None:
+        ref = (f" (screen map from {reference}: rms {matte.screen.rms_px:.2f} px, "
+               f"{100 * matte.screen.inlier_fraction:.0f} % inliers)")
+    click.echo(f"decoded in {dt:.2f} s{ref}: mask {int(m.sum())} px, valid {int((matte.valid & m).sum())} px "
                f"inside; wrote flow.exr, rho.exr, mask.exr and previews to {out}")

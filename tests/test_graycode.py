@@ -171,3 +171,104 @@ def test_decoder_errors_name_the_file(tmp_path):
     res = runner.invoke(main, ["decode-graycode", str(tmp_path), "--out", str(tmp_path / "dec")])
     assert res.exit_code == 2 and "code_002.exr" in res.output and "NaN" in res.output
     assert not (tmp_path / "dec").exists(), "nothing is written on bad input"
+
+
+def photo_frames(cs: CodeSpace, H_true, size, shift=None, region=None, gain=1.0):
+    """A camera of `size` (w, h) photographing a monitor showing the patterns: pixel p sees the texel nearest to
+    H_true^-1 (p + shift) (shift only inside `region`), with transmission `gain` there. Frames by file name."""
+    import cv2
+
+    w, h = size
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    if shift is not None:
+        u, v = u + shift[0] * region, v + shift[1] * region
+    s = cv2.perspectiveTransform(np.stack([u, v], -1).reshape(-1, 1, 2), np.linalg.inv(H_true)).reshape(h, w, 2)
+    cx, cy = np.rint(s[..., 0]).astype(int), np.rint(s[..., 1]).astype(int)
+    on = (cx >= 0) & (cx < cs.cols) & (cy >= 0) & (cy < cs.rows)
+    cx, cy = np.clip(cx, 0, cs.cols - 1), np.clip(cy, 0, cs.rows - 1)
+    lit = on * np.where(region if region is not None else False, gain, 1.0)
+    man = manifest(cs, False, "png")
+    man.update(width=w, height=h, roi=[0, 0, w, h])
+    frames = {man["white"]: np.repeat(lit[..., None], 3, -1).astype(np.float32),
+              man["black"]: np.zeros((h, w, 3), np.float32)}
+    for fr in man["frames"]:
+        (pat,) = fr["patterns"]
+        vals = pattern_1d(cs, tuple(pat))
+        plane = (vals[cx] if pat[0] == "x" else vals[cy]) * lit
+        frames[fr["file"]] = np.repeat(plane[..., None], 3, -1).astype(np.float32)
+    return man, frames
+
+
+def write_photo_folder(folder, man, frames):
+    import json
+    from matting_render.io import write_png
+    folder.mkdir(parents=True)
+    for name, img in frames.items():
+        write_png(folder / name, np.rint(img * 65535).astype(np.uint16))
+    (folder / "manifest.json").write_text(json.dumps(man))
+
+
+def test_photos_with_an_object_free_reference_decode_true_flow(tmp_path):
+    """A monitor seen obliquely (homography, 1.3 px per texel, not filling the view) behind a 'lens' that shifts
+    the view by (4, -3) px and passes 80 % inside a disc: with --reference the flow, mask and rho come out
+    right; without it, the code space is taken for image pixels and the flow is wrong."""
+    import cv2
+    cs = CodeSpace(64, 48)
+    size = (96, 72)
+    a = np.deg2rad(6)
+    H_true = np.array([[1.3 * np.cos(a), -1.3 * np.sin(a), 9.0], [1.3 * np.sin(a), 1.3 * np.cos(a), 2.0],
+                       [2e-4, 1e-4, 1.0]])
+    v, u = np.mgrid[0:72, 0:96]
+    disc = (u - 48.0) ** 2 + (v - 36.0) ** 2 < 14.0 ** 2
+    ref = tmp_path / "ref"
+    write_photo_folder(ref, *photo_frames(cs, H_true, size))
+    obj = tmp_path / "obj"
+    write_photo_folder(obj, *photo_frames(cs, H_true, size, shift=(4.0, -3.0), region=disc, gain=0.8))
+
+    res = CliRunner().invoke(main, ["decode-graycode", str(obj), "--reference", str(ref), "--out",
+                                    str(tmp_path / "dec")])
+    assert res.exit_code == 0, res.output
+    assert "screen map from" in res.output and "rms" in res.output
+    m = decode_folder(obj, reference=ref)
+    assert m.screen.rms_px < 0.6 and m.screen.inlier_fraction > 0.99
+    iou = (m.mask & disc).sum() / (m.mask | disc).sum()
+    assert iou > 0.95
+    inside = m.mask & disc & m.valid
+    err = m.flow[inside] - [4.0, -3.0]
+    epe = np.linalg.norm(err, axis=-1)
+    # integer texels of 1.3 px: uniform +-0.65 px per axis, so EPE median 0.52 px is the quantisation limit
+    assert np.median(epe) < 0.6 and np.percentile(epe, 95) < 1.0
+    assert np.abs(err.mean(0)).max() < 0.1          # and no bias
+    assert np.allclose(np.median(m.rho[inside]), 0.8, atol=0.01)
+    # pixels beyond the monitor's edge have no calibration: invalid, not background
+    on_screen = cv2.perspectiveTransform(np.stack([u, v], -1).reshape(-1, 1, 2).astype(np.float64),
+                                         np.linalg.inv(H_true)).reshape(72, 96, 2)
+    off = (on_screen < -1).any(-1) | (on_screen[..., 0] > 64) | (on_screen[..., 1] > 48)
+    assert off.sum() > 500 and not m.valid[off].any() and not m.mask[off].any()
+    # without the reference, the code space is mistaken for image pixels
+    naive = decode_folder(obj)
+    assert np.median(np.linalg.norm(naive.flow[inside] - [4.0, -3.0], axis=-1)) > 5.0
+
+
+def test_reference_that_is_not_one_homography_is_refused(tmp_path):
+    """The monitor moved halfway through the reference capture (two different views in one folder): refused
+    with one line naming the reference manifest, and nothing is written."""
+    cs = CodeSpace(64, 48)
+    H1 = np.array([[1.3, 0, 9.0], [0, 1.3, 2.0], [0, 0, 1.0]])
+    H2 = np.array([[1.3, 0, 14.0], [0, 1.3, 6.0], [0, 0, 1.0]])
+    man, f1 = photo_frames(cs, H1, (96, 72))
+    _, f2 = photo_frames(cs, H2, (96, 72))
+    half = np.arange(96) >= 48
+    frames = {k: np.where(half[None, :, None], f2[k], f1[k]) for k in f1}
+    write_photo_folder(tmp_path / "ref", man, frames)
+    write_photo_folder(tmp_path / "obj", man, f1)
+    res = CliRunner().invoke(main, ["decode-graycode", str(tmp_path / "obj"), "--reference",
+                                    str(tmp_path / "ref"), "--out", str(tmp_path / "dec")])
+    assert res.exit_code == 2
+    assert str(tmp_path / "ref" / "manifest.json") in res.output and "not one homography" in res.output
+    assert not (tmp_path / "dec").exists()
+    # a reference of another code space
+    other, f3 = photo_frames(CodeSpace(32, 48), H1, (96, 72))
+    write_photo_folder(tmp_path / "ref32", other, f3)
+    res = CliRunner().invoke(main, ["decode-graycode", str(tmp_path / "obj"), "--reference", str(tmp_path / "ref32")])
+    assert res.exit_code == 2 and "code space differs" in res.output
