@@ -20,6 +20,12 @@ CV_TO_BLENDER = np.diag([1.0, -1.0, -1.0])
 MM = 0.001
 
 
+def enable_nodes(block) -> None:
+    """Give a material or world its node tree: always there from Blender 5.0, which deprecates use_nodes."""
+    if bpy.app.version < (5, 0, 0):
+        block.use_nodes = True
+
+
 def run_main(main):
     """Script entry: `python SCRIPT.py job.json`; bad input -> `error: PATH: problem`, exit 2."""
     job_path = Path(sys.argv[-1])
@@ -41,7 +47,7 @@ def reset_scene():
     scene = bpy.context.scene
     world = bpy.data.worlds.new("World")
     scene.world = world
-    world.use_nodes = True
+    enable_nodes(world)
     bg = world.node_tree.nodes["Background"]
     bg.inputs["Color"].default_value = (0, 0, 0, 1)
     bg.inputs["Strength"].default_value = 0.0
@@ -173,7 +179,7 @@ def import_mesh(scene, path, name: str = "object", collection=None):
 def emission_material(name: str, image=None, strength: float = 1.0):
     """Emission shader showing `image` with Closest lookup, Non-Color (codes stay exact 0/1)."""
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    enable_nodes(mat)
     nt = mat.node_tree
     nt.nodes.clear()
     out = nt.nodes.new("ShaderNodeOutputMaterial")
@@ -212,7 +218,7 @@ def calibration_glass(name: str, ior: float, roughness: float = 0.0, glass_bsdf:
     (A deterministic rho from refraction weighted by a Fresnel node was tried and dropped: the Fresnel node uses
     the raw shading normal, the Glass BSDF a corrected one, and they disagree by up to 0.3 at grazing incidence.)"""
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    enable_nodes(mat)
     nt = mat.node_tree
     nt.nodes.clear()
     out = nt.nodes.new("ShaderNodeOutputMaterial")
@@ -229,7 +235,7 @@ def calibration_glass(name: str, ior: float, roughness: float = 0.0, glass_bsdf:
 def glass_material(name: str, ior: float, roughness: float = 0.0):
     """Glass BSDF (for RGB renders)."""
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    enable_nodes(mat)
     nt = mat.node_tree
     nt.nodes.clear()
     out = nt.nodes.new("ShaderNodeOutputMaterial")

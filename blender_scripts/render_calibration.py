@@ -37,7 +37,7 @@ class Screen:
         self.obj = bpy.data.objects.new("screen", me)
         scene.collection.objects.link(self.obj)
         mat = bpy.data.materials.new("screen")
-        mat.use_nodes = True
+        bc.enable_nodes(mat)
         nt = mat.node_tree
         nt.nodes.clear()
         out = nt.nodes.new("ShaderNodeOutputMaterial")

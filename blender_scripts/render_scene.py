@@ -41,7 +41,7 @@ def distractor_mesh(d):
 
 def diffuse_material(name, color):
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    bc.enable_nodes(mat)
     bsdf = mat.node_tree.nodes.get("Principled BSDF")
     bsdf.inputs["Base Color"].default_value = (*color, 1.0)
     bsdf.inputs["Roughness"].default_value = 0.6
