@@ -64,21 +64,36 @@ def bbox(ys: np.ndarray, xs: np.ndarray) -> list[int]:
     return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
 
-def bbox_obj(K, R, t, vertices) -> list[int]:
-    """Box of the whole projected object (may reach beyond the image, as BOP's enlarged render gives)."""
-    X = np.asarray(vertices) @ np.asarray(R).T + np.asarray(t)
-    uv = X @ np.asarray(K).T
-    uv = np.floor(uv[:, :2] / uv[:, 2:3] + 0.5).astype(np.int64)
-    return bbox(uv[:, 1], uv[:, 0])
+def amodal_extent(mask: np.ndarray, K, R, t, mesh) -> tuple[int, list[int]]:
+    """(px_count_all, bbox_obj) as BOP's calc_gt_info gives them: over the whole silhouette, truncated part
+    included. BOP renders on a canvas 3x the image; here Blender's amodal mask is kept inside the image and only
+    an object that reaches past the frame is z-buffered on that canvas for the part outside."""
+    from .depth_render import mesh_arrays, render_depth
+
+    h, w = mask.shape
+    verts, faces = mesh_arrays(mesh)
+    X = verts @ np.asarray(R, np.float64).reshape(3, 3).T + np.asarray(t, np.float64)
+    uv = X @ np.asarray(K, np.float64).reshape(3, 3).T
+    uv = uv[:, :2] / uv[:, 2:3]
+    if uv.min() >= 0 and uv[:, 0].max() <= w - 1 and uv[:, 1].max() <= h - 1:   # no pixel centre outside
+        ys, xs = np.nonzero(mask)
+        return int(mask.sum()), bbox(ys, xs)
+    K_big = np.asarray(K, np.float64).reshape(3, 3).copy()
+    K_big[0, 2] += w
+    K_big[1, 2] += h
+    big = render_depth((verts, faces), R, t, K_big, 3 * w, 3 * h) > 0
+    big[h:2 * h, w:2 * w] = mask
+    ys, xs = np.nonzero(big)
+    return int(big.sum()), bbox(ys - h, xs - w)
 
 
-def gt_info(mask: np.ndarray, visib: np.ndarray, depth_valid: np.ndarray, box_obj: list[int]) -> dict:
-    all_ = int(mask.sum())
+def gt_info(mask: np.ndarray, visib: np.ndarray, depth_valid: np.ndarray, px_count_all: int,
+            box_obj: list[int]) -> dict:
     vis = int(visib.sum())
     ys, xs = np.nonzero(visib)
-    return {"bbox_obj": box_obj, "bbox_visib": bbox(ys, xs), "px_count_all": all_,
+    return {"bbox_obj": box_obj, "bbox_visib": bbox(ys, xs), "px_count_all": px_count_all,
             "px_count_valid": int((mask & depth_valid).sum()), "px_count_visib": vis,
-            "visib_fract": float(vis / all_) if all_ > 0 else 0.0}
+            "visib_fract": float(vis / px_count_all) if px_count_all > 0 else 0.0}
 
 
 def to_model_xyz(pos_cam: np.ndarray, R, t, mask: np.ndarray) -> np.ndarray:
@@ -180,7 +195,7 @@ class Renderer:
             m = self.models[inst.obj_id]
             gt.append({"cam_R_m2c": [float(x) for x in np.ravel(inst.R)],
                        "cam_t_m2c": [float(x) for x in inst.t], "obj_id": int(inst.obj_id)})
-            info.append(gt_info(mask, visib, body, bbox_obj(cam.K, inst.R, inst.t, m.mesh.vertices)))
+            info.append(gt_info(mask, visib, body, *amodal_extent(mask, cam.K, inst.R, inst.t, m.mesh)))
             rfa.append({"obj_id": int(inst.obj_id), "screen_depth_mm": float(s.screen_depth), "ior": m.ior,
                         "code": man["code"],
                         "renderer": {"engine": "CYCLES", "blender": blender,
@@ -275,7 +290,17 @@ def config_fingerprint(cfg: DatasetConfig) -> dict:
     d.pop("path")
     for s in d["splits"].values():
         s.pop("views")  # more views may be added later
-    return json.loads(json.dumps(d))  # tuples -> lists, as read back from disk
+    return _drop_unset(json.loads(json.dumps(d)))  # tuples -> lists, as read back from disk
+
+
+def _drop_unset(v):
+    """Leave out keys whose value is null (unset options), so a key added later with a null default does not
+    make earlier datasets look as if they came from another config."""
+    if isinstance(v, dict):
+        return {k: _drop_unset(x) for k, x in v.items() if x is not None}
+    if isinstance(v, list):
+        return [_drop_unset(x) for x in v]
+    return v
 
 
 def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, int] = (0, 1),
@@ -291,7 +316,7 @@ def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, 
     out.mkdir(parents=True, exist_ok=True)
     fp_path = out / "render_config.json"
     fp = config_fingerprint(cfg)
-    if fp_path.is_file() and resume and read_json(fp_path) != fp:
+    if fp_path.is_file() and resume and _drop_unset(read_json(fp_path)) != fp:
         raise InputError(cfg.path, f"{out} was rendered with a different config; use another --out "
                                    "(or rerun without --resume to start over)")
     models = mdl.write_models(cfg, out)   # validates every mesh before anything else is written

@@ -172,7 +172,7 @@ def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_f
     """
     from tqdm import tqdm
 
-    from .depth_render import render_depth
+    from matting_render.depth_render import render_depth
 
     dataset_dir = Path(dataset_dir)
     scenes = load_scenes(dataset_dir, split)

@@ -143,7 +143,7 @@ def vsd(R_e, t_e, R_g, t_g, depth_test, K, delta, taus, normalized_by_diameter, 
     if callable(renderer):
         render = renderer
     else:
-        from .depth_render import mesh_arrays, render_depth
+        from matting_render.depth_render import mesh_arrays, render_depth
 
         mesh = mesh_arrays(renderer)
 

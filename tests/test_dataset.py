@@ -111,9 +111,13 @@ def test_maps_agree_with_gt_info(dataset):
                 visib = read_image(d / "mask_visib" / f"{n}.png")
                 assert set(np.unique(mask)) <= {0, 255} and mask.dtype == np.uint8
                 m, v = mask > 0, visib > 0
-                assert m.sum() == i["px_count_all"] > 100 and v.sum() == i["px_count_visib"]
+                assert v.sum() == i["px_count_visib"] and i["px_count_all"] >= m.sum() > 100
                 ys, xs = np.nonzero(v)
                 assert i["bbox_visib"] == [xs.min(), ys.min(), xs.max() - xs.min(), ys.max() - ys.min()]
+                if not (m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any()):   # not truncated
+                    ys, xs = np.nonzero(m)
+                    assert i["px_count_all"] == m.sum()
+                    assert i["bbox_obj"] == [xs.min(), ys.min(), xs.max() - xs.min(), ys.max() - ys.min()]
                 assert (depth[v] > 0).all()
                 R, t = np.array(g["cam_R_m2c"]).reshape(3, 3), np.array(g["cam_t_m2c"])
                 # xyz: the model point seen at each pixel projects back onto that pixel's centre
@@ -175,6 +179,24 @@ def test_killed_run_resumes_to_identical_dataset(dataset, tmp_path):
     for f in files:
         if f.endswith(".exr"):
             read_exr(out / f)   # raises on truncated files
+
+
+@pytest.mark.parametrize("cu", [31.5, 0.5, -10.5, 70.5])
+def test_truncated_object_counts_its_whole_silhouette(cu):
+    """px_count_all and bbox_obj include the part beyond the frame (BOP's enlarged render): a 40x40 px square
+    plate facing the camera, centred at column cu of a 64x48 image, edges between pixel centres."""
+    import trimesh
+    from matting_render.dataset import amodal_extent
+    from matting_render.depth_render import render_depth
+
+    K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+    plate = trimesh.creation.box(extents=[200, 200, 1])      # 40 px at 500 mm
+    R, t = np.eye(3), np.array([(cu - 31.5) * 5.0, 0.0, 500.0])
+    inside = render_depth(plate, R, t, K, 64, 48) > 0        # what Blender's amodal mask holds
+    n, box = amodal_extent(inside, K, R, t, plate)
+    assert n == 1600
+    assert box == [int(cu - 19.5), 4, 39, 39]
+    assert inside.sum() == 40 * 40 - 40 * max(0, int(-(cu - 19.5))) - 40 * max(0, int(cu + 20.5 - 64))
 
 
 def test_scene_json_rebuild_waits_for_a_shard_holding_the_lock(tmp_path):
@@ -262,7 +284,7 @@ def test_depth_renderer_matches_blender_depth(dataset):
     """reflow6d's CPU z-buffer (used by VSD) against Blender's first-hit depth of the same poses."""
     import trimesh
 
-    from reflow6d.depth_render import render_depth
+    from matting_render.depth_render import render_depth
     _, out = dataset
     d = out / "test" / "000000"
     gt = json.loads((d / "scene_gt.json").read_text())

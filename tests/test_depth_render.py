@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from reflow6d.depth_render import DepthRenderer, render_depth
+from matting_render.depth_render import DepthRenderer, render_depth
 
 
 def rot_x(a):

@@ -14,7 +14,7 @@ from matting_render.errors import InputError
 from matting_render.io import write_json, write_png
 from reflow6d import metrics as M
 from reflow6d.bop_results import read_results, results_filename, write_results
-from reflow6d.depth_render import render_depth
+from matting_render.depth_render import render_depth
 from reflow6d.evaluate import evaluate_cmd, evaluate_estimates, load_detections, markdown_table
 
 W, H = 160, 120

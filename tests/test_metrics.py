@@ -7,7 +7,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from reflow6d import metrics as M
-from reflow6d.depth_render import render_depth
+from matting_render.depth_render import render_depth
 
 RNG = np.random.default_rng(0)
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
