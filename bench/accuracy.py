@@ -4,8 +4,10 @@
   .venv/bin/python bench/accuracy.py --data demo_out/data --checkpoint demo_out/run/last.pt
   # the ablations and the geometric baseline: train each variant (or reuse OUT/VARIANT/last.pt), evaluate, tabulate
   .venv/bin/python bench/accuracy.py --data demo_out/data --ablations --iterations 3000 --out runs/ablations
+  # learning curves: every DIR/itN.pt of one or more runs (e.g. copies of last.pt taken during training)
+  .venv/bin/python bench/accuracy.py --data DATA --snapshots full=RUN/snaps --snapshots geometric=RUN2/snaps
 
-Writes OUT/accuracy.{md,json} (the table) beside each variant's evaluation (OUT/VARIANT/eval/), and prints
+Writes OUT/accuracy.{md,json} (the table; OUT/curve.{md,json,png} for --snapshots) beside each variant's evaluation (OUT/VARIANT/eval/), and prints
 whether the paper's ordering holds: full > without compositing > without flow, and refractive > geometric.
 Not a test: numbers depend on the data and the training budget.
 """
@@ -67,6 +69,53 @@ def ordering(rows: list[dict], key: str = "ADD(-S) 0.1d") -> list[str]:
     return out
 
 
+def snapshot_files(folder: Path) -> list[tuple[int, Path]]:
+    """(iteration, path) of folder/itN.pt, by iteration."""
+    from matting_render.errors import InputError
+
+    found = sorted((int(p.stem[2:]), p) for p in folder.glob("it*.pt") if p.stem[2:].isdigit())
+    if not found:
+        raise InputError(folder, "no itN.pt snapshots in this folder")
+    return found
+
+
+def plot_curve(points: dict[str, list[tuple[int, float, float]]], png: Path) -> None:
+    """ADD(-S) at 0.1 d (solid) and AR (dashed) in % against iteration, one colour per run (OpenCV)."""
+    import cv2
+    import numpy as np
+
+    from matting_render.io import write_png
+
+    W, H, L, R, T, B = 900, 420, 60, 170, 20, 40
+    img = np.full((H, W, 3), 255, np.uint8)
+    xmax = max(it for pts in points.values() for it, _, _ in pts) or 1
+    X = lambda it: int(L + it / xmax * (W - L - R))            # noqa: E731
+    Y = lambda pct: int(T + (100 - pct) / 100 * (H - T - B))   # noqa: E731
+    cv2.rectangle(img, (L, T), (W - R, H - B), (0, 0, 0), 1)
+    for pct in range(0, 101, 20):
+        cv2.line(img, (L, Y(pct)), (W - R, Y(pct)), (225, 225, 225), 1)
+        cv2.putText(img, f"{pct}", (L - 30, Y(pct) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    cv2.putText(img, f"iteration (0 .. {xmax})", (L, H - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    palette = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148)]
+    for j, (name, pts) in enumerate(points.items()):
+        col = palette[j % len(palette)]
+        for k, dashed in ((1, False), (2, True)):
+            xy = [(X(p[0]), Y(100 * p[k])) for p in pts if p[k] is not None]
+            for a, b in zip(xy, xy[1:]):
+                if dashed:
+                    for f in np.linspace(0, 1, 12)[::2]:
+                        g = min(1.0, f + 1 / 11)
+                        cv2.line(img, (int(a[0] + f * (b[0] - a[0])), int(a[1] + f * (b[1] - a[1]))),
+                                 (int(a[0] + g * (b[0] - a[0])), int(a[1] + g * (b[1] - a[1]))), col, 2, cv2.LINE_AA)
+                else:
+                    cv2.line(img, a, b, col, 2, cv2.LINE_AA)
+            for q in xy:
+                cv2.circle(img, q, 3, col, -1, cv2.LINE_AA)
+        cv2.putText(img, f"{name}: ADD(-S)", (W - R + 10, T + 16 + 36 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1)
+        cv2.putText(img, "  - - AR", (W - R + 10, T + 34 + 36 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1)
+    write_png(png, img, rgb=False)
+
+
 @click.command()
 @click.option("--data", default="demo_out/data", show_default=True, type=click.Path(path_type=Path),
               help="BOP dataset folder with a test split.")
@@ -81,13 +130,19 @@ def ordering(rows: list[dict], key: str = "ADD(-S) 0.1d") -> list[str]:
 @click.option("--obj", "objs", multiple=True, help="Object(s) to train on (default: every model).")
 @click.option("--device", default=None, help="Training device (auto: CUDA when present).")
 @click.option("--retrain", is_flag=True, help="Retrain variants that already have OUT/VARIANT/last.pt.")
+@click.option("--snapshots", multiple=True, metavar="NAME=DIR",
+              help="Learning curve: evaluate every DIR/itN.pt (repeatable, one per run).")
 @click.option("--no-vsd", is_flag=True, help="Skip VSD (faster; AR is then not reported).")
 @click.option("--out", default="runs/bench_accuracy", show_default=True, type=click.Path(path_type=Path))
-def main(data, split, checkpoint, ablations, variants, config, iterations, objs, device, retrain, no_vsd, out):
+def main(data, split, checkpoint, ablations, variants, config, iterations, objs, device, retrain, snapshots, no_vsd,
+         out):
     from matting_render.errors import InputError
     from reflow6d.evaluate import evaluate_checkpoint
 
     try:
+        if snapshots:
+            curve(data, split, snapshots, not no_vsd, out)
+            return
         runs = []   # (name, checkpoint, train seconds)
         if ablations:
             from reflow6d.train import apply_ablations, load_config, train
@@ -138,6 +193,35 @@ def main(data, split, checkpoint, ablations, variants, config, iterations, objs,
                                                    "ordering": checks}, indent=2) + "\n")
     click.echo(md)
     click.echo(f"wrote {out / 'accuracy.md'} and {out / 'accuracy.json'}")
+
+
+def curve(data, split, snapshots, vsd: bool, out: Path) -> None:
+    from matting_render.errors import InputError
+    from reflow6d.evaluate import evaluate_checkpoint
+
+    points, rows = {}, []
+    for spec in snapshots:
+        name, sep, folder = spec.partition("=")
+        if not sep:
+            raise InputError(spec, "--snapshots takes NAME=DIR")
+        points[name] = []
+        for it, ckpt in snapshot_files(Path(folder)):
+            m, _ = evaluate_checkpoint(data, split, ckpt, out / name / f"it{it}", method=name.replace("_", "-"),
+                                       vsd=vsd, n_overlays=0, progress=False)
+            rows.append(dict(row(name, m, None), iteration=it))
+            points[name].append((it, m["ADD(-S)"]["0.1"], m["AR"]))
+            ar = "-" if m["AR"] is None else f"{100 * m['AR']:.1f}"
+            click.echo(f"[{name} it {it}] ADD(-S) 0.1d {100 * m['ADD(-S)']['0.1']:.1f}  AR {ar}")
+    for r in rows:
+        r.pop("train s")
+        r["variant"] = f"{r['variant']} @ {r.pop('iteration')}"
+    out.mkdir(parents=True, exist_ok=True)
+    md = f"Learning curve on `{data}` / {split} (recalls in %).\n\n" + table(rows)
+    (out / "curve.md").write_text(md)
+    (out / "curve.json").write_text(json.dumps({"data": str(data), "split": split, "rows": rows}, indent=2) + "\n")
+    plot_curve(points, out / "curve.png")
+    click.echo(md)
+    click.echo(f"wrote {out / 'curve.md'}, {out / 'curve.json'} and {out / 'curve.png'}")
 
 
 if __name__ == "__main__":
