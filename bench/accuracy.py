@@ -131,7 +131,8 @@ def plot_curve(points: dict[str, list[tuple[int, float, float]]], png: Path) -> 
 @click.option("--device", default=None, help="Training device (auto: CUDA when present).")
 @click.option("--retrain", is_flag=True, help="Retrain variants that already have OUT/VARIANT/last.pt.")
 @click.option("--snapshots", multiple=True, metavar="NAME=DIR",
-              help="Learning curve: evaluate every DIR/itN.pt (repeatable, one per run).")
+              help="Learning curve: evaluate every DIR/itN.pt (repeatable, one per run); snapshots evaluated "
+                   "by an earlier call (OUT/NAME/itN/metrics.json newer than the file) are reused.")
 @click.option("--no-vsd", is_flag=True, help="Skip VSD (faster; AR is then not reported).")
 @click.option("--out", default="runs/bench_accuracy", show_default=True, type=click.Path(path_type=Path))
 def main(data, split, checkpoint, ablations, variants, config, iterations, objs, device, retrain, snapshots, no_vsd,
@@ -206,8 +207,15 @@ def curve(data, split, snapshots, vsd: bool, out: Path) -> None:
             raise InputError(spec, "--snapshots takes NAME=DIR")
         points[name] = []
         for it, ckpt in snapshot_files(Path(folder)):
-            m, _ = evaluate_checkpoint(data, split, ckpt, out / name / f"it{it}", method=name.replace("_", "-"),
-                                       vsd=vsd, n_overlays=0, progress=False)
+            ev = out / name / f"it{it}"
+            done = ev / "metrics.json"
+            fresh = done.is_file() and done.stat().st_mtime > ckpt.stat().st_mtime
+            cached = json.loads(done.read_text()) if fresh else None
+            if cached is not None and (cached["AR"] is not None or not vsd):
+                m = cached   # evaluated by an earlier call (snapshots do not change): reuse
+            else:
+                m, _ = evaluate_checkpoint(data, split, ckpt, ev, method=name.replace("_", "-"), vsd=vsd,
+                                           n_overlays=0, progress=False)
             rows.append(dict(row(name, m, None), iteration=it))
             points[name].append((it, m["ADD(-S)"]["0.1"], m["AR"]))
             ar = "-" if m["AR"] is None else f"{100 * m['AR']:.1f}"
