@@ -40,6 +40,7 @@ def row(name: str, m: dict, train_s: float | None) -> dict:
             "ADD(-S) 0.02d": m["ADD(-S)"]["0.02"], "AR": m["AR"], "AR_VSD": m["AR_VSD"],
             "AR_MSSD": m["AR_MSSD"], "AR_MSPD": m["AR_MSPD"], "keypoint MAE px": m["keypoint_mae_px"]["mean"],
             "re median deg": m["re_deg"]["median"], "te median mm": m["te_mm"]["median"],
+            "tz median mm": m["tz_mm"]["median"] if "tz_mm" in m else None,
             "targets": m["n_targets"], "train s": train_s}
 
 

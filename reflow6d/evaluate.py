@@ -251,6 +251,7 @@ def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_f
                     e["ad"][g] = e["adi"][g] if M.is_symmetric(info) else e["add"][g]
                     e["te"][g] = M.te(t_e, t_g)
                     extra[(est_id, g)] = {"re": M.re(R_e, R_g), "te": e["te"][g],
+                                          "tz": abs(float(np.ravel(t_e)[2] - np.ravel(t_g)[2])),
                                           "kp": M.keypoint_mae(R_e, t_e, R_g, t_g, K, kps[obj_id], syms[obj_id])}
                     if have_vsd:
                         if not M.overlapping_sphere_projections(0.5 * diam, t_e, t_g):
@@ -284,7 +285,7 @@ def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_f
                 if g in paired:
                     x = extra[(paired[g], g)]
                     eid = paired[g]
-                    rec.update(re_deg=x["re"], te_mm=x["te"], keypoint_mae_px=x["kp"])
+                    rec.update(re_deg=x["re"], te_mm=x["te"], tz_mm=x["tz"], keypoint_mae_px=x["kp"])
                     for k in ("ad", "mssd", "mspd"):
                         rec[f"{k}_norm"] = next(r["errors"][g] for r in errs[k] if r["est_id"] == eid)
                 pairs.append(rec)
@@ -306,7 +307,7 @@ def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_f
         out["ADI"] = {str(th): M.recall(gsel["adi"], th)[0] for th in M.ADDS_THRESHOLDS}
         ps = [p for p in pairs if sel(p)]
         out["n_missing"] = sum(p["est_id"] < 0 for p in ps)
-        for key in ("re_deg", "te_mm", "keypoint_mae_px"):
+        for key in ("re_deg", "te_mm", "tz_mm", "keypoint_mae_px"):   # tz: depth error, the hard part
             out[key] = _stats([p[key] for p in ps if key in p])
         return out
 

@@ -101,7 +101,7 @@ def test_gt_as_estimate_gives_recall_and_ar_one(bop):
     for key in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD"):
         assert r[key] == 1.0
     assert r["ADD(-S)"] == {"0.02": 1.0, "0.05": 1.0, "0.1": 1.0}
-    for key in ("re_deg", "te_mm", "keypoint_mae_px"):
+    for key in ("re_deg", "te_mm", "tz_mm", "keypoint_mae_px"):
         assert r[key]["max"] == pytest.approx(0.0, abs=1e-4) and r[key]["n"] == N_TARGETS
     assert set(r["per_object"]) == {"1", "2"} and r["per_object"]["2"]["AR"] == 1.0
     assert all(v == 1.0 for c in r["recall_curves"]["vsd"].values() for v in c.values())
@@ -123,6 +123,9 @@ def test_translation_offset_known_recalls(bop):
     assert r["per_object"]["2"]["AR_MSSD"] == 1.0
     assert r["AR_VSD"] is None and r["AR"] is None
     assert r["te_mm"]["max"] == pytest.approx(0.27 * d)
+    assert r["tz_mm"]["max"] == pytest.approx(0.0, abs=1e-9)   # the offset is lateral
+    ests[2]["t"] = ests[2]["t"] + [0, 0, 0.1 * d]
+    assert evaluate_estimates(root, "test", ests, vsd=False, progress=False)["tz_mm"]["max"] == pytest.approx(0.1 * d)
 
 
 def test_spin_about_symmetry_axis_is_free_for_mssd_not_for_add(bop):
