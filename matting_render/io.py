@@ -16,6 +16,12 @@ import numpy as np
 from .errors import InputError
 
 
+# mkstemp creates files readable by their owner only; finished files get the usual mode (0666 less the umask),
+# read once here while the process is single-threaded (os.umask can only be read by setting it).
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 @contextlib.contextmanager
 def atomic_target(path):
     """Yield a temporary path beside `path` (same suffix); rename it onto `path` only if the block succeeds."""
@@ -25,6 +31,7 @@ def atomic_target(path):
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

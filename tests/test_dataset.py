@@ -152,6 +152,14 @@ def test_exrs_open_in_opencv(dataset):
     assert r.returncode == 0 and r.stdout.startswith("ok 12"), r.stderr
 
 
+def test_dataset_files_are_readable_by_others_as_the_umask_allows(dataset):
+    """Atomic writes go through mkstemp (owner-only files); a shared dataset must come out with the usual modes."""
+    _, out = dataset
+    umask = os.umask(0)
+    os.umask(umask)
+    assert {p.stat().st_mode & 0o777 for p in out.rglob("*") if p.is_file()} == {0o666 & ~umask}
+
+
 def test_killed_run_resumes_to_identical_dataset(dataset, tmp_path):
     """Kill a second run after its first finished image; --resume completes it; every JSON equals the first run's
     (determinism) and no file is missing, duplicated or left half-written."""
