@@ -7,8 +7,8 @@
   # learning curves: every DIR/itN.pt of one or more runs (e.g. copies of last.pt taken during training)
   .venv/bin/python bench/accuracy.py --data DATA --snapshots full=RUN/snaps --snapshots geometric=RUN2/snaps
 
-Writes OUT/accuracy.{md,json} (the table; OUT/curve.{md,json,png} for --snapshots) beside each variant's evaluation (OUT/VARIANT/eval/), and prints
-whether the paper's ordering holds: full > without compositing > without flow, and refractive > geometric.
+Writes OUT/accuracy.{md,json} (the table; OUT/curve.{md,json,png} for --snapshots) beside each variant's
+evaluation (OUT/VARIANT/eval/), and prints whether the paper's ordering holds: full > without compositing > without flow, and refractive > geometric.
 Not a test: numbers depend on the data and the training budget.
 """
 from __future__ import annotations
@@ -129,7 +129,8 @@ def plot_curve(points: dict[str, list[tuple[int, float, float]]], png: Path) -> 
 @click.option("--config", default="configs/reflow6d.yaml", show_default=True, help="Training config.")
 @click.option("--iterations", type=int, default=None, help="Training iterations per variant (config default).")
 @click.option("--obj", "objs", multiple=True, help="Object(s) to train on (default: every model).")
-@click.option("--device", default=None, help="Training device (auto: CUDA when present).")
+@click.option("--device", default=None, help="Training device (auto: CUDA when present); --snapshots "
+                                            "evaluates on it too (default cpu).")
 @click.option("--retrain", is_flag=True, help="Retrain variants that already have OUT/VARIANT/last.pt.")
 @click.option("--snapshots", multiple=True, metavar="NAME=DIR",
               help="Learning curve: evaluate every DIR/itN.pt (repeatable, one per run); snapshots evaluated "
@@ -143,7 +144,7 @@ def main(data, split, checkpoint, ablations, variants, config, iterations, objs,
 
     try:
         if snapshots:
-            curve(data, split, snapshots, not no_vsd, out)
+            curve(data, split, snapshots, not no_vsd, out, device or "cpu")
             return
         runs = []   # (name, checkpoint, train seconds)
         if ablations:
@@ -197,7 +198,7 @@ def main(data, split, checkpoint, ablations, variants, config, iterations, objs,
     click.echo(f"wrote {out / 'accuracy.md'} and {out / 'accuracy.json'}")
 
 
-def curve(data, split, snapshots, vsd: bool, out: Path) -> None:
+def curve(data, split, snapshots, vsd: bool, out: Path, device: str = "cpu") -> None:
     from matting_render.errors import InputError
     from reflow6d.evaluate import evaluate_checkpoint
 
@@ -212,11 +213,13 @@ def curve(data, split, snapshots, vsd: bool, out: Path) -> None:
             done = ev / "metrics.json"
             fresh = done.is_file() and done.stat().st_mtime > ckpt.stat().st_mtime
             cached = json.loads(done.read_text()) if fresh else None
-            if cached is not None and (cached["AR"] is not None or not vsd):
-                m = cached   # evaluated by an earlier call (snapshots do not change): reuse
+            same = cached is not None and (cached.get("dataset"), cached.get("split"), cached.get("checkpoint")) == (
+                Path(data).name, split, str(ckpt))
+            if same and (cached["AR"] is not None or not vsd):
+                m = cached   # this snapshot on this data, evaluated by an earlier call: reuse
             else:
                 m, _ = evaluate_checkpoint(data, split, ckpt, ev, method=name.replace("_", "-"), vsd=vsd,
-                                           n_overlays=0, progress=False)
+                                           n_overlays=0, device=device, progress=False)
             rows.append(dict(row(name, m, None), iteration=it))
             points[name].append((it, m["ADD(-S)"]["0.1"], m["AR"]))
             ar = "-" if m["AR"] is None else f"{100 * m['AR']:.1f}"

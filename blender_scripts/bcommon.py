@@ -21,8 +21,8 @@ MM = 0.001
 
 
 def enable_nodes(block) -> None:
-    """Give a material or world its node tree: always there from Blender 5.0, which deprecates use_nodes."""
-    if bpy.app.version < (5, 0, 0):
+    """Give a material or world its node tree (Blender 5.0 always creates one and deprecates use_nodes)."""
+    if block.node_tree is None:
         block.use_nodes = True
 
 

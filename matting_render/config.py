@@ -286,7 +286,10 @@ def _symmetries(path, where, v):
 
 
 def _continuous_symmetries(path, where, v):
-    """BOP's symmetries_continuous: [{axis: [x, y, z], offset: [x, y, z] mm (default 0)}]; axes are normalised."""
+    """BOP's symmetries_continuous: [{axis: [x, y, z], offset: [x, y, z] mm (default 0)}]; axes are normalised.
+    null keeps the default (the z axis for revolved stand-ins)."""
+    if v is None:
+        return None
     if not isinstance(v, list):
         raise _err(path, where, "expected a list of {axis: [x, y, z], offset: [x, y, z]} (offset in mm)")
     out = []

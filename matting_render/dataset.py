@@ -237,7 +237,11 @@ def scene_json_lock(out):
     a stale read-then-write could land last."""
     fd = os.open(out, os.O_RDONLY)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as e:   # NFS / Lustre may refuse flock on a directory: rebuild unlocked
+            click.echo(f"warning: {out}: cannot lock the folder ({e.strerror}); if shards finished together, "
+                       "rerun one with --resume to rebuild the scene JSONs", err=True)
         yield
     finally:
         os.close(fd)   # releases the lock

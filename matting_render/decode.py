@@ -120,22 +120,37 @@ def fit_screen_map(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions
     idx = idx[:: max(1, len(idx) // 200_000)]
     src = np.stack([codes["x"].ravel()[idx], codes["y"].ravel()[idx]], -1).astype(np.float64)
     dst = np.stack([u.ravel()[idx], v.ravel()[idx]], -1).astype(np.float64)
-    H, inl = cv2.findHomography(src, dst, cv2.RANSAC, 2.0, maxIters=4000, confidence=0.999)
+    # Integer texels make every correspondence off by up to half a texel, which misleads 4-point RANSAC samples:
+    # RANSAC only finds a start, then least squares over the points within reach of quantisation refines it.
+    H, _ = cv2.findHomography(src, dst, cv2.RANSAC, 3.0, maxIters=4000, confidence=0.999)
     if H is None:
         raise InputError(where, "reference: no homography maps the screen texels to the image")
-    inl = inl.ravel().astype(bool)
-    tmp = ScreenMap(H, 0.0, float(inl.mean()), codes, trusted, np.zeros(0))
-    qx, qy = tmp.to_image(src[inl, 0], src[inl, 1])
-    rms = float(np.sqrt(np.mean((qx - dst[inl, 0]) ** 2 + (qy - dst[inl, 1]) ** 2)))
+    tmp = ScreenMap(H, 0.0, 0.0, codes, trusted, np.zeros(0))
+    for _ in range(3):
+        scale = float(np.sqrt(abs(np.linalg.det(tmp.H[:2, :2] / tmp.H[2, 2]))))   # px per texel
+        qx, qy = tmp.to_image(src[:, 0], src[:, 1])
+        resid = np.hypot(qx - dst[:, 0], qy - dst[:, 1])
+        inl = resid < 1.0 + 0.75 * scale           # half a texel diagonal, plus a pixel of slack
+        if inl.sum() < 4:
+            break
+        H_ls, _ = cv2.findHomography(src[inl], dst[inl], 0)
+        if H_ls is None:
+            break
+        tmp.H = H_ls
+    scale = float(np.sqrt(abs(np.linalg.det(tmp.H[:2, :2] / tmp.H[2, 2]))))
+    qx, qy = tmp.to_image(src[:, 0], src[:, 1])
+    resid = np.hypot(qx - dst[:, 0], qy - dst[:, 1])
+    inl = resid < 1.0 + 0.75 * scale
+    tmp.inlier_fraction = float(inl.mean())
+    rms = float(np.sqrt(np.mean(resid[inl] ** 2))) if inl.any() else float("inf")
     # Integer texels alone leave 0.41 texel rms (uniform +-0.5 per axis); allow half a pixel more.
-    scale = float(np.sqrt(abs(np.linalg.det(H[:2, :2] / H[2, 2]))))
     if tmp.inlier_fraction < 0.9 or rms > 0.5 + 0.41 * scale:
         raise InputError(where, f"reference: the screen is not one homography away from the image "
                                 f"(rms {rms:.2f} px, {100 * tmp.inlier_fraction:.0f} % inliers); undistort the "
                                 f"photos first and keep the camera and monitor still")
     white = frames[man["white"]]
     black = frames[man["black"]] if man.get("black") else np.zeros_like(white)
-    return ScreenMap(H, rms, tmp.inlier_fraction, codes, trusted, np.maximum((white - black) @ LUMA, 0.0))
+    return ScreenMap(tmp.H, rms, tmp.inlier_fraction, codes, trusted, np.maximum((white - black) @ LUMA, 0.0))
 
 
 def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions(),
@@ -170,6 +185,8 @@ def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = Decod
         valid_roi &= reference.trusted
     matte = Matte.empty(W, H)
     matte.screen = reference
+    if reference is not None:
+        matte.valid[:] = False   # outside the roi nothing was calibrated
     matte.mask[y0:y1, x0:x1] = mask
     matte.valid[y0:y1, x0:x1] = valid_roi
     matte.flow[y0:y1, x0:x1] = np.where((mask & valid_roi)[..., None], flow_roi, 0.0)

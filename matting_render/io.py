@@ -16,10 +16,21 @@ import numpy as np
 from .errors import InputError
 
 
-# mkstemp creates files readable by their owner only; finished files get the usual mode (0666 less the umask),
-# read once here while the process is single-threaded (os.umask can only be read by setting it).
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+def _process_umask() -> int:
+    """The umask, read without changing it (Linux); elsewhere set-and-restore, once, at import."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# mkstemp creates files readable by their owner only; finished files get the usual mode (0666 less the umask).
+_UMASK = _process_umask()
 
 
 @contextlib.contextmanager

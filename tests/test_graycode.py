@@ -272,3 +272,22 @@ def test_reference_that_is_not_one_homography_is_refused(tmp_path):
     write_photo_folder(tmp_path / "ref32", other, f3)
     res = CliRunner().invoke(main, ["decode-graycode", str(tmp_path / "obj"), "--reference", str(tmp_path / "ref32")])
     assert res.exit_code == 2 and "code space differs" in res.output
+
+
+def test_reference_fit_accepts_coarse_texels():
+    """4 px texels (a coarse pattern on a big monitor): RANSAC's inlier distance grows with the texel size, so the
+    fit holds and the object-free capture decodes to zero flow within the quantisation of the texels."""
+    from matting_render.decode import fit_screen_map
+    cs = CodeSpace(24, 18)
+    H_true = np.array([[4.0, 0.2, 0.3], [-0.1, 4.0, 0.6], [0, 0, 1.0]])
+    man, frames = photo_frames(cs, H_true, (92, 70))
+    screen = fit_screen_map(man, frames)
+    assert screen.inlier_fraction > 0.95 and screen.rms_px < 0.5 + 0.41 * 4
+    m = decode(man, frames, reference=screen)
+    inner = screen.trusted
+    assert inner.mean() > 0.8 and not m.mask[inner].any()
+    cx, cy = np.meshgrid([0, 12, 23], [0, 9, 17])   # texels across the screen land within 0.5 px of the truth
+    qx, qy = screen.to_image(cx, cy)
+    tx, ty, w = np.einsum("ij,jab->iab", H_true, np.stack([cx, cy, np.ones_like(cx)]))
+    tx, ty = tx / w, ty / w
+    assert np.hypot(qx - tx, qy - ty).max() < 0.5
