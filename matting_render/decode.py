@@ -56,7 +56,8 @@ def decode_codes(pos: np.ndarray, neg: np.ndarray, signal: np.ndarray, min_contr
 
 
 def read_codes(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions()):
-    """Frames -> (code space, {"x", "y"}: texel index per roi pixel, trusted: every bit of both axes readable)."""
+    """Frames -> (code space, {"x", "y"}: texel index per roi pixel, trusted: every bit of both axes readable,
+    white - black luminance per roi pixel)."""
     cs = CodeSpace.from_dict(man["code"])
     if cs.kind != "gray":
         raise InputError(man.get("_path", "manifest.json"), f"decoder expects Gray codes, manifest says {cs.kind}")
@@ -71,7 +72,8 @@ def read_codes(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = D
         for ch, (axis, bit, inv) in enumerate(fr["patterns"]):
             value[(axis, int(bit), int(inv))] = level(frames[fr["file"]], ch)
             signal[(axis, int(bit))] = np.maximum(level(white, ch) - level(black, ch), 0.0)
-    trusted = (white - black) @ LUMA >= opts.min_signal
+    lum = (white - black) @ LUMA
+    trusted = lum >= opts.min_signal
     codes = {}
     for axis, bits, n in (("x", cs.bits_x, cs.cols), ("y", cs.bits_y, cs.rows)):
         order = list(reversed(range(bits)))
@@ -83,7 +85,13 @@ def read_codes(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = D
         sig = np.stack([signal[(axis, b)] for b in order])
         codes[axis], ok = decode_codes(pos, neg, sig, opts.min_contrast)
         trusted &= ok & (codes[axis] < n)
-    return cs, codes, trusted
+    return cs, codes, trusted, lum
+
+
+def apply_homography(H: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    w = H[2, 0] * x + H[2, 1] * y + H[2, 2]
+    return (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / w, (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / w
 
 
 @dataclass
@@ -99,10 +107,7 @@ class ScreenMap:
     signal: np.ndarray       # white - black luminance of the reference
 
     def to_image(self, cx: np.ndarray, cy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        h = self.H
-        x, y = np.asarray(cx, np.float64), np.asarray(cy, np.float64)
-        w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
-        return (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
+        return apply_homography(self.H, cx, cy)
 
 
 def fit_screen_map(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions()) -> ScreenMap:
@@ -111,7 +116,7 @@ def fit_screen_map(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions
     import cv2
 
     where = man.get("_path", "manifest.json")
-    cs, codes, trusted = read_codes(man, frames, opts)
+    _, codes, trusted, lum = read_codes(man, frames, opts)
     x0, y0, x1, y1 = man["roi"]
     v, u = np.mgrid[y0:y1, x0:x1]
     idx = np.flatnonzero(trusted)
@@ -120,37 +125,34 @@ def fit_screen_map(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions
     idx = idx[:: max(1, len(idx) // 200_000)]
     src = np.stack([codes["x"].ravel()[idx], codes["y"].ravel()[idx]], -1).astype(np.float64)
     dst = np.stack([u.ravel()[idx], v.ravel()[idx]], -1).astype(np.float64)
+
+    def fit_error(H):
+        """(pixels per texel, residual per point, inliers: within half a texel diagonal plus a pixel)."""
+        scale = float(np.sqrt(abs(np.linalg.det(H[:2, :2] / H[2, 2]))))
+        qx, qy = apply_homography(H, src[:, 0], src[:, 1])
+        resid = np.hypot(qx - dst[:, 0], qy - dst[:, 1])
+        return scale, resid, resid < 1.0 + 0.75 * scale
+
     # Integer texels make every correspondence off by up to half a texel, which misleads 4-point RANSAC samples:
     # RANSAC only finds a start, then least squares over the points within reach of quantisation refines it.
     H, _ = cv2.findHomography(src, dst, cv2.RANSAC, 3.0, maxIters=4000, confidence=0.999)
     if H is None:
         raise InputError(where, "reference: no homography maps the screen texels to the image")
-    tmp = ScreenMap(H, 0.0, 0.0, codes, trusted, np.zeros(0))
     for _ in range(3):
-        scale = float(np.sqrt(abs(np.linalg.det(tmp.H[:2, :2] / tmp.H[2, 2]))))   # px per texel
-        qx, qy = tmp.to_image(src[:, 0], src[:, 1])
-        resid = np.hypot(qx - dst[:, 0], qy - dst[:, 1])
-        inl = resid < 1.0 + 0.75 * scale           # half a texel diagonal, plus a pixel of slack
-        if inl.sum() < 4:
-            break
-        H_ls, _ = cv2.findHomography(src[inl], dst[inl], 0)
+        _, _, inl = fit_error(H)
+        H_ls = cv2.findHomography(src[inl], dst[inl], 0)[0] if inl.sum() >= 4 else None
         if H_ls is None:
             break
-        tmp.H = H_ls
-    scale = float(np.sqrt(abs(np.linalg.det(tmp.H[:2, :2] / tmp.H[2, 2]))))
-    qx, qy = tmp.to_image(src[:, 0], src[:, 1])
-    resid = np.hypot(qx - dst[:, 0], qy - dst[:, 1])
-    inl = resid < 1.0 + 0.75 * scale
-    tmp.inlier_fraction = float(inl.mean())
+        H = H_ls
+    scale, resid, inl = fit_error(H)
+    inlier_fraction = float(inl.mean())
     rms = float(np.sqrt(np.mean(resid[inl] ** 2))) if inl.any() else float("inf")
     # Integer texels alone leave 0.41 texel rms (uniform +-0.5 per axis); allow half a pixel more.
-    if tmp.inlier_fraction < 0.9 or rms > 0.5 + 0.41 * scale:
+    if inlier_fraction < 0.9 or rms > 0.5 + 0.41 * scale:
         raise InputError(where, f"reference: the screen is not one homography away from the image "
-                                f"(rms {rms:.2f} px, {100 * tmp.inlier_fraction:.0f} % inliers); undistort the "
+                                f"(rms {rms:.2f} px, {100 * inlier_fraction:.0f} % inliers); undistort the "
                                 f"photos first and keep the camera and monitor still")
-    white = frames[man["white"]]
-    black = frames[man["black"]] if man.get("black") else np.zeros_like(white)
-    return ScreenMap(tmp.H, rms, tmp.inlier_fraction, codes, trusted, np.maximum((white - black) @ LUMA, 0.0))
+    return ScreenMap(H, rms, inlier_fraction, codes, trusted, np.maximum(lum, 0.0))
 
 
 def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions(),
@@ -161,8 +163,8 @@ def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = Decod
     Without `reference` the code space lies in image pixels (renders: docs/FORMATS.md, "Code space"). With one
     (photos of a monitor), landing points go through the object-free screen map, the mask is where the code
     differs from the reference's by 2 texels or more (or cannot be read), and pixels the reference could not
-    read are invalid."""
-    cs, codes, trusted = read_codes(man, frames, opts)
+    read are invalid; rho, unless given, is white - black over the reference's."""
+    cs, codes, trusted, lum = read_codes(man, frames, opts)
     W, H = int(man["width"]), int(man["height"])
     x0, y0, x1, y1 = man["roi"]
     v, u = np.mgrid[y0:y1, x0:x1]
@@ -190,6 +192,8 @@ def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = Decod
     matte.mask[y0:y1, x0:x1] = mask
     matte.valid[y0:y1, x0:x1] = valid_roi
     matte.flow[y0:y1, x0:x1] = np.where((mask & valid_roi)[..., None], flow_roi, 0.0)
+    if rho is None and reference is not None:
+        rho = np.maximum(lum, 0.0) / np.maximum(reference.signal, 1e-6)
     if rho is not None:
         matte.rho[y0:y1, x0:x1] = np.where(mask, np.clip(rho, 0.0, 1.0), 1.0)
     return matte
@@ -260,9 +264,6 @@ def decode_folder(folder, opts: DecodeOptions = DecodeOptions(), reference=None)
             rho = rho / np.maximum(read_single(folder / man["rho_reference"], shape), 1e-6)
     elif man.get("rho_reference"):  # photos: the white capture over the object-free white capture
         rho = (frames[man["white"]] @ LUMA) / np.maximum(read_single(folder / man["rho_reference"], shape), 1e-6)
-    elif screen is not None:        # photos with a reference capture: (white - black) over the reference's
-        black = frames[man["black"]] if man.get("black") else 0.0
-        rho = np.maximum((frames[man["white"]] - black) @ LUMA, 0.0) / np.maximum(screen.signal, 1e-6)
     return decode(man, frames, opts, mask=mask, rho=rho, reference=screen)
 
 
