@@ -69,12 +69,11 @@ def amodal_extent(mask: np.ndarray, K, R, t, mesh) -> tuple[int, list[int]]:
     included. BOP renders on a canvas 3x the image; here Blender's amodal mask is kept inside the image and only
     an object that reaches past the frame is z-buffered on that canvas for the part outside."""
     from .depth_render import mesh_arrays, render_depth
+    from .scene import project
 
     h, w = mask.shape
     verts, faces = mesh_arrays(mesh)
-    X = verts @ np.asarray(R, np.float64).reshape(3, 3).T + np.asarray(t, np.float64)
-    uv = X @ np.asarray(K, np.float64).reshape(3, 3).T
-    uv = uv[:, :2] / uv[:, 2:3]
+    uv = project(K, verts @ np.asarray(R, np.float64).reshape(3, 3).T + np.asarray(t, np.float64))
     if uv.min() >= 0 and uv[:, 0].max() <= w - 1 and uv[:, 1].max() <= h - 1:   # no pixel centre outside
         ys, xs = np.nonzero(mask)
         return int(mask.sum()), bbox(ys, xs)
