@@ -3,12 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def pixel_rays(K, width: int, height: int) -> np.ndarray:
-    """Unit ray directions (H, W, 3) through every pixel centre; pixel (u, v) centre is (u, v) as `K @ x` gives it."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    d = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(np.asarray(K, np.float64)).T
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+from .geometry import pixel_rays
 
 
 def refract(d: np.ndarray, n: np.ndarray, eta: float) -> tuple[np.ndarray, np.ndarray]:

@@ -10,6 +10,8 @@ import functools
 import numpy as np
 import torch
 
+from matting_render.geometry import rotation_about
+
 
 def _numpy_friendly(fn):
     """Run `fn` on torch tensors; when the first argument is numpy, convert all array args and return numpy."""
@@ -99,32 +101,6 @@ def site_decode(site, K, crop_center, box_wh, crop_side, out_res):
     return ray * (z / ray[..., 2])[..., None]
 
 
-def rotation_error_deg(R_e, R_g):
-    """Angle of R_e^T R_g in degrees (numpy, any leading dims)."""
-    R_e, R_g = np.asarray(R_e, np.float64), np.asarray(R_g, np.float64)
-    tr = np.trace(np.swapaxes(R_e, -1, -2) @ R_g, axis1=-2, axis2=-1)
-    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
-
-
-def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
-    """n uniformly distributed rotations (n, 3, 3) from unit quaternions."""
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
-
-
-def axis_angle_matrix(axis, angle: float) -> np.ndarray:
-    """Rodrigues: rotation by `angle` (rad) about `axis` (numpy)."""
-    a = np.asarray(axis, np.float64)
-    a = a / np.linalg.norm(a)
-    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx
-
-
 def symmetry_rotations(model_info: dict, continuous_step_deg: float = 10.0) -> np.ndarray:
     """Rotation parts of the BOP symmetry set (identity, discrete, continuous samples, their compositions).
 
@@ -137,5 +113,5 @@ def symmetry_rotations(model_info: dict, continuous_step_deg: float = 10.0) -> n
     cont = [np.eye(3)]
     for s in model_info.get("symmetries_continuous", []):
         n = int(np.ceil(360.0 / continuous_step_deg))
-        cont += [axis_angle_matrix(s["axis"], 2 * np.pi * i / n) for i in range(1, n)]
+        cont += [rotation_about(s["axis"], 2 * np.pi * i / n) for i in range(1, n)]
     return np.stack([c @ d for d in disc for c in cont])

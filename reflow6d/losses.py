@@ -2,28 +2,14 @@
 differentiable compositing loss. All weights come from LossConfig (configs/reflow6d.yaml `loss:`)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from matting_render.geometry import rotation_angle_deg
+
 from . import geometry
-
-
-@dataclass
-class LossConfig:
-    mask: float = 1.0
-    flow: float = 1.0
-    rho: float = 1.0
-    region: float = 1.0
-    xyz: float = 1.0          # geometric baseline only
-    rot: float = 1.0          # symmetry-aware point matching on R
-    centroid: float = 1.0     # L1 on SITE (dx, dy)
-    z: float = 1.0            # L1 on SITE dz
-    composite: float = 1.0
-    no_composite: bool = False  # ablation switch: drop the compositing loss
-    sym_step_deg: float = 10.0  # continuous symmetries sampled this coarsely for the rotation loss
+from .config import LossConfig
 
 
 def _masked_l1(pred, gt, m):
@@ -32,18 +18,18 @@ def _masked_l1(pred, gt, m):
     return (torch.abs(pred - gt) * m).sum() / m.sum().clamp_min(1.0)
 
 
-def composite_torch(bg, mask, rho, flow):
-    """Differentiable TOM-Net compositing (eq. 8): C = (1 - m) B + m rho B(p + flow), bilinear grid_sample.
-    bg (B,3,h,w); mask, rho (B,1,h,w); flow (B,2,h,w) in units of the map side (flow_px / w)."""
-    B, _, h, w = bg.shape
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=bg.dtype, device=bg.device),
-                            torch.arange(w, dtype=bg.dtype, device=bg.device), indexing="ij")
-    # align_corners=False: pixel centre u maps to (2u + 1) / w - 1, so a shift of du pixels is 2 du / w
-    base = torch.stack([(2 * xs + 1) / w - 1, (2 * ys + 1) / h - 1], dim=-1)
-    grid = base[None] + 2.0 * flow.permute(0, 2, 3, 1) * torch.tensor([1.0, w / h], dtype=bg.dtype,
-                                                                       device=bg.device)
-    look = F.grid_sample(bg, grid, mode="bilinear", padding_mode="border", align_corners=False)
-    return (1 - mask) * bg + mask * rho * look
+def composite_torch(background, flow, rho, mask):
+    """matting_render.composite.composite in torch, differentiable (bilinear grid_sample, border replicated),
+    same argument order and units: background (B,3,h,w), flow (B,2,h,w) in pixels of these maps, rho and mask
+    (B,1,h,w). C = (1 - m) B + m rho B(p + flow)."""
+    _, _, h, w = background.shape
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=background.dtype, device=background.device),
+                            torch.arange(w, dtype=background.dtype, device=background.device), indexing="ij")
+    # align_corners=False: pixel u maps to (2u + 1) / w - 1
+    look_at = torch.stack([xs, ys])[None] + flow
+    grid = torch.stack([(2 * look_at[:, 0] + 1) / w - 1, (2 * look_at[:, 1] + 1) / h - 1], dim=-1)
+    look = F.grid_sample(background, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return (1 - mask) * background + mask * rho * look
 
 
 class PoseLossContext:
@@ -54,11 +40,6 @@ class PoseLossContext:
                                    for m in models]).to(device)
         self.syms = [torch.as_tensor(geometry.symmetry_rotations(m.info, sym_step_deg), dtype=torch.float32)
                      .to(device) for m in models]
-
-    def to(self, device):
-        self.points = self.points.to(device)
-        self.syms = [s.to(device) for s in self.syms]
-        return self
 
 
 def _point_matching(R_pred, R_gt, obj_index, ctx: PoseLossContext):
@@ -106,8 +87,9 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig, ctx: PoseLossContext
     if not cfg.no_composite and ("flow" in out or "rho" in out):
         def comp():
             ones, zeros = torch.ones_like(m), torch.zeros_like(batch["flow"])
-            c_pred = composite_torch(batch["bg"], out["mask"], out.get("rho", ones), out.get("flow", zeros))
-            c_gt = composite_torch(batch["bg"], m, batch["rho"], batch["flow"])
+            side = batch["bg"].shape[-1]          # flow is regressed in map-side units
+            c_pred = composite_torch(batch["bg"], out.get("flow", zeros) * side, out.get("rho", ones), out["mask"])
+            c_gt = composite_torch(batch["bg"], batch["flow"] * side, batch["rho"], m)
             return _masked_l1(c_pred, c_gt, m)
 
         add("composite", cfg.composite, comp)
@@ -120,5 +102,5 @@ def rotation_errors_deg(R_pred, R_gt, obj_index, ctx: PoseLossContext) -> np.nda
     out = []
     for b in range(R_pred.shape[0]):
         gts = (R_gt[b] @ ctx.syms[int(obj_index[b])]).detach().cpu().numpy()
-        out.append(geometry.rotation_error_deg(R_pred[b].detach().cpu().numpy()[None], gts).min())
+        out.append(rotation_angle_deg(R_pred[b].detach().cpu().numpy()[None], gts).min())
     return np.asarray(out)

@@ -13,19 +13,17 @@ import math
 import numpy as np
 from scipy import spatial
 
+from matting_render import geometry
+
 # ---------------------------------------------------------------------------------------------------- helpers
+# bop_toolkit_lib.misc's names and argument orders for matting_render.geometry's transform / project_posed.
 
-
-def transform_pts(pts, R, t) -> np.ndarray:
-    """x = R X + t for each row of pts (n, 3)."""
-    pts = np.asarray(pts, np.float64)
-    return pts @ np.asarray(R, np.float64).reshape(3, 3).T + np.asarray(t, np.float64).reshape(1, 3)
+transform_pts = geometry.transform          # (pts (n, 3), R, t) -> R X + t per row
 
 
 def project_pts(pts, K, R, t) -> np.ndarray:
     """Pixel coordinates (n, 2) of model points; pixel centres at integers, exactly K @ x (OpenCV / BOP)."""
-    p = transform_pts(pts, R, t) @ np.asarray(K, np.float64).reshape(3, 3).T
-    return p[:, :2] / p[:, 2:3]
+    return geometry.project_posed(K, R, t, pts)
 
 
 def depth_to_dist(depth, K) -> np.ndarray:
@@ -194,14 +192,6 @@ def vsd_from_depths(depth_e, depth_g, depth_test, K, delta, taus, normalized_by_
 # ---------------------------------------------------------------------------------------------------- symmetries
 
 
-def rotation_matrix(angle: float, axis) -> np.ndarray:
-    """Rotation by `angle` (rad) about the unit direction of `axis` (Rodrigues)."""
-    a = np.asarray(axis, np.float64).reshape(3)
-    a = a / np.linalg.norm(a)
-    Kx = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * Kx + (1.0 - math.cos(angle)) * (Kx @ Kx)
-
-
 def get_symmetry_transformations(model_info: dict, max_sym_disc_step: float = 0.01) -> list[dict]:
     """The object's symmetry transformations as in bop_toolkit_lib.misc: list of {"R": 3x3, "t": 3x1 (mm)}.
 
@@ -221,7 +211,7 @@ def get_symmetry_transformations(model_info: dict, max_sym_disc_step: float = 0.
         n = int(np.ceil(np.pi / max_sym_disc_step))
         step = 2.0 * np.pi / n
         for i in range(n):
-            R = rotation_matrix(i * step, axis)
+            R = geometry.rotation_about(axis, i * step)
             trans_cont.append({"R": R, "t": -R @ offset + offset})
 
     if not trans_cont:
@@ -271,7 +261,7 @@ def box_corners(model_info: dict) -> np.ndarray:
 
 
 # Edges of the box from `box_corners` (corner index bits: x = 4, y = 2, z = 1).
-BOX_EDGES = [(a, b) for a in range(8) for b in range(8) if a < b and bin(a ^ b).count("1") == 1]
+BOX_EDGES = [(a, b) for a in range(8) for b in range(8) if a < b and (a ^ b).bit_count() == 1]
 
 
 # ---------------------------------------------------------------------------------------------------- scoring

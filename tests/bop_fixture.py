@@ -67,9 +67,9 @@ def _bbox(mask):
 def write_fixture(root, n_images: int = 8, width: int = 128, height: int = 96, seed: int = 0,
                   split: str = "train_pbr", n_objects: int = 1) -> Path:
     """Write DATASET root with `n_images` views (one instance each, objects cycling) and return its path."""
-    from reflow6d.backgrounds import linear_to_srgb, procedural_background
-    from reflow6d.data import composite
-    from reflow6d.geometry import random_rotations
+    from matting_render.backgrounds import linear_to_srgb, procedural_background_srgb, srgb_to_linear
+    from matting_render.composite import composite
+    from matting_render.geometry import random_rotations
 
     root = Path(root)
     rng = np.random.default_rng(seed)
@@ -92,8 +92,8 @@ def write_fixture(root, n_images: int = 8, width: int = 128, height: int = 96, s
         mask, xyz, depth, nrm = render_instance(meshes[oid], Rs[im], t, K, width, height)
         flow = np.where(mask[..., None], -7.0 * nrm[..., :2] + 1.5 * np.sin(xyz[..., :2] / 9.0), 0.0)
         rho = np.where(mask, 0.55 + 0.35 * np.abs(nrm[..., 2]), 1.0)
-        bg = procedural_background(height, width, rng)
-        rgb = np.round(linear_to_srgb(composite(bg, mask, rho, flow)) * 255).astype(np.uint8)
+        bg = srgb_to_linear(procedural_background_srgb(width, height, rng))
+        rgb = np.round(linear_to_srgb(composite(bg, flow, rho, mask)) * 255).astype(np.uint8)
         stem = f"{im:06d}_000000"
         io.write_png(scene / "rgb" / f"{im:06d}.png", rgb)
         io.write_png(scene / "depth" / f"{im:06d}.png", np.round(depth / 0.1).astype(np.uint16))

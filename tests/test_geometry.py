@@ -2,11 +2,12 @@
 import numpy as np
 import torch
 
+from matting_render.geometry import random_rotations, rotation_about
 from reflow6d import geometry as g
 
 
 def _rots(n, seed=0):
-    return g.random_rotations(n, np.random.default_rng(seed))
+    return random_rotations(n, np.random.default_rng(seed))
 
 
 def test_rot6d_round_trip_float64_and_float32():
@@ -39,7 +40,7 @@ def test_allo_is_identity_on_axis_and_a_y_rotation_off_axis():
     assert np.abs(g.allo_to_ego(R, np.array([0.0, 0.0, 500.0])) - R).max() < 1e-15
     # object at (x, 0, z): the view rotation turns the optical axis toward it, about +y by atan2(x, z)
     x, z = 300.0, 400.0
-    expect = g.axis_angle_matrix([0, 1, 0], np.arctan2(x, z))
+    expect = rotation_about([0, 1, 0], np.arctan2(x, z))
     assert np.abs(g.allo_to_ego(np.eye(3), np.array([x, 0.0, z])) - expect).max() < 1e-12
     # and it maps the optical axis onto the ray to the object
     assert np.allclose(expect @ [0, 0, 1], np.array([x, 0, z]) / 500.0)

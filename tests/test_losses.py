@@ -4,9 +4,8 @@ import dataclasses
 import numpy as np
 import torch
 
-from reflow6d import data as D
-from reflow6d import geometry
-from reflow6d.losses import LossConfig, PoseLossContext, _point_matching, composite_torch, compute_losses
+from matting_render.geometry import rotation_about
+from reflow6d.losses import LossConfig, PoseLossContext, _point_matching, compute_losses
 from reflow6d.model import ModelConfig, ReFlow6D
 
 
@@ -31,16 +30,6 @@ def _batch(B=2, n=16, seed=0):
 def _ctx():
     pts = np.random.default_rng(0).normal(size=(200, 3)) * 20
     return PoseLossContext([_Model(pts, {"diameter": 100.0})], 10.0)
-
-
-def test_composite_torch_matches_numpy_composite():
-    b = _batch(B=1, n=16)
-    flow_px = b["flow"][0].permute(1, 2, 0).numpy() * 16  # map-side units -> pixels
-    ref = D.composite(b["bg"][0].permute(1, 2, 0).numpy(), b["mask"][0, 0].numpy() > 0, b["rho"][0, 0].numpy(),
-                      flow_px)
-    got = composite_torch(b["bg"], b["mask"], b["rho"], b["flow"])[0].permute(1, 2, 0).numpy()
-    # cv2.remap quantises lookups to 1/32 px: on a random background (slope <= 1 per px) that is < 1/64
-    assert np.abs(got - ref).max() < 1 / 64 + 1e-4 and np.abs(got - ref).mean() < 3e-3
 
 
 def _only_composite(no_composite):
@@ -96,7 +85,7 @@ def test_point_matching_is_symmetry_aware():
     ctx_sym = PoseLossContext([_Model(pts, sym_info)], 10.0)
     ctx_plain = PoseLossContext([_Model(pts, {"diameter": 100.0})], 10.0)
     R_gt = torch.eye(3)[None]
-    R_pred = torch.tensor(geometry.axis_angle_matrix([0, 0, 1], np.radians(30)), dtype=torch.float32)[None]
+    R_pred = torch.tensor(rotation_about([0, 0, 1], np.radians(30)), dtype=torch.float32)[None]
     idx = torch.zeros(1, dtype=torch.long)
     assert float(_point_matching(R_pred, R_gt, idx, ctx_sym)) < 1e-5  # 30 deg is one of the sampled symmetries
     assert float(_point_matching(R_pred, R_gt, idx, ctx_plain)) > 0.05

@@ -6,8 +6,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from reflow6d import metrics as M
 from matting_render.depth_render import render_depth
+from matting_render.geometry import rotation_about
+from reflow6d import metrics as M
 
 RNG = np.random.default_rng(0)
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
@@ -65,7 +66,7 @@ def test_rotation_about_continuous_symmetry_axis():
     pts = ring_pts()
     syms = M.get_symmetry_transformations(CYL_INFO, 0.01)
     R_g, t_g = rand_pose()
-    spin = M.rotation_matrix(37 * 2 * np.pi / 315, [0, 0, 1])   # a sampled angle: exact symmetry
+    spin = rotation_about([0, 0, 1], 37 * 2 * np.pi / 315)   # a sampled angle: exact symmetry
     R_e = R_g @ spin
     assert M.mssd(R_e, t_g, R_g, t_g, pts, syms) == pytest.approx(0.0, abs=1e-9)
     assert M.mspd(R_e, t_g, R_g, t_g, K, pts, syms) == pytest.approx(0.0, abs=1e-9)
@@ -73,7 +74,7 @@ def test_rotation_about_continuous_symmetry_axis():
     assert M.add(R_e, t_g, R_g, t_g, pts) > 10.0
     assert M.re(R_e, R_g) == pytest.approx(37 * 360 / 315, abs=1e-6)
     # Any other angle: at most half a sampling step, r pi / 315 <= 0.01 r, for points at radius r.
-    R_e2 = R_g @ M.rotation_matrix(1.2345, [0, 0, 1])
+    R_e2 = R_g @ rotation_about([0, 0, 1], 1.2345)
     assert M.mssd(R_e2, t_g, R_g, t_g, pts, syms) < 0.01 * 30 * 1.01
 
 
@@ -138,7 +139,7 @@ def test_symmetry_transformations_like_the_toolkit():
     n = math.ceil(math.pi / 0.01)
     assert n == 315 and len(cont) == n
     assert np.allclose(cont[0]["R"], np.eye(3)) and np.allclose(cont[0]["t"], 0)
-    assert np.allclose(cont[1]["R"], M.rotation_matrix(2 * np.pi / n, [0, 0, 1]))
+    assert np.allclose(cont[1]["R"], rotation_about([0, 0, 1], 2 * np.pi / n))
     flip = np.diag([1.0, -1.0, -1.0, 1.0])
     flip[:3, 3] = [0, 0, 4.0]
     info = {"symmetries_discrete": [flip.ravel().tolist()],
@@ -147,7 +148,7 @@ def test_symmetry_transformations_like_the_toolkit():
     n = math.ceil(math.pi / 0.05)
     assert len(syms) == 2 * n
     # Order and composition: discrete outer, continuous inner; R = R_c R_d, t = R_c t_d + t_c.
-    Rc = M.rotation_matrix(3 * 2 * np.pi / n, [0, 0, 1])
+    Rc = rotation_about([0, 0, 1], 3 * 2 * np.pi / n)
     off = np.array([[1.0], [2.0], [0.0]])
     s = syms[n + 3]
     assert np.allclose(s["R"], Rc @ flip[:3, :3])
@@ -214,7 +215,7 @@ def test_keypoints_box_corners_and_centre():
     assert M.keypoint_mae(np.eye(3), t + [2, 0, 0], np.eye(3), t, K, kp[8:]) == pytest.approx(2.0)
     pts = ring_pts()
     syms = M.get_symmetry_transformations(CYL_INFO, 0.01)
-    spin = M.rotation_matrix(10 * 2 * np.pi / 315, [0, 0, 1])
+    spin = rotation_about([0, 0, 1], 10 * 2 * np.pi / 315)
     assert M.keypoint_mae(spin, t, np.eye(3), t, K, pts[:5], syms) == pytest.approx(0.0, abs=1e-9)
     assert M.keypoint_mae(spin, t, np.eye(3), t, K, pts[:5]) > 1.0
 

@@ -7,6 +7,7 @@ import pytest
 
 from matting_render import models, scene
 from matting_render.config import load_config
+from matting_render.geometry import project
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -46,7 +47,7 @@ def test_upright_on_one_plane_inside_view(demo):
             assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1)
             assert 400 <= t[2] <= 900
             X = geoms[inst.obj_id].points @ R.T + t
-            uv = scene.project(K, X)
+            uv = project(K, X)
             inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= 159.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= 119.5)
             assert inside.mean() >= 0.8
         # no two bounding spheres overlap; the screen is behind all of them
@@ -73,10 +74,3 @@ def test_visible_fraction_analytic():
     assert scene.visible_fraction(K, 100, 100, X, []) == 0.5
     # a sphere between the camera and the first point hides it
     assert scene.visible_fraction(K, 100, 100, X, [(np.array([0, 0, 50.0]), 5.0)]) == 0.0
-
-
-def test_backgrounds_deterministic():
-    a = scene.procedural_background(5, 40, 30)
-    assert a.shape == (30, 40, 3) and a.min() >= 0 and a.max() <= 1
-    assert np.array_equal(a, scene.procedural_background(5, 40, 30))
-    assert not np.array_equal(a, scene.procedural_background(6, 40, 30))
