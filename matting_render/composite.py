@@ -56,36 +56,14 @@ def ssim(a: np.ndarray, b: np.ndarray, peak: float = 1.0) -> float:
 
 
 # ------------------------------------------------------------------------------------------ dataset walk
-def instances(dataset) -> list[dict]:
-    """Every instance of the dataset: split, scene folder, im_id, k, gt, gt_info, rfa entries."""
-    from .io import read_json
+def dataset_instances(dataset) -> list:
+    """Every instance of every split (bop.Instance), or one InputError when the dataset has none."""
+    from . import bop
 
-    dataset = Path(dataset)
-    out = []
-    for split in ("train_pbr", "test"):
-        base = dataset / split
-        for sd in sorted(base.glob("[0-9]" * 6)) if base.is_dir() else []:
-            if not (sd / "scene_gt.json").is_file():
-                continue
-            gt, info = read_json(sd / "scene_gt.json"), read_json(sd / "scene_gt_info.json")
-            rfa, cam = read_json(sd / "scene_rfa.json"), read_json(sd / "scene_camera.json")
-            for im in sorted(gt, key=int):
-                for k, g in enumerate(gt[im]):
-                    out.append({"split": split, "dir": sd, "im_id": int(im), "k": k, "gt": g,
-                                "info": info[im][k], "rfa": rfa[im][k], "K": cam[im]["cam_K"]})
-    if not out:
-        raise InputError(dataset, "no rendered images found (train_pbr/*/scene_gt.json, test/*/scene_gt.json)")
-    return out
-
-
-def read_matte(inst: dict):
-    from .io import read_flow_exr, read_gray_exr, read_image
-
-    n = f"{inst['im_id']:06d}_{inst['k']:06d}"
-    flow, valid = read_flow_exr(inst["dir"] / "flow" / f"{n}.exr")
-    rho = read_gray_exr(inst["dir"] / "rho" / f"{n}.exr")
-    mask = read_image(inst["dir"] / "mask" / f"{n}.png") > 0
-    return flow, valid, rho, mask
+    insts = bop.instances(dataset)
+    if not insts:
+        raise InputError(dataset, "no rendered images found (SPLIT/SCENE/scene_gt.json)")
+    return insts
 
 
 def load_background(path, width: int, height: int) -> np.ndarray:
@@ -103,12 +81,6 @@ def load_background(path, width: int, height: int) -> np.ndarray:
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
-def dataset_size(dataset) -> tuple[int, int]:
-    from .io import read_json
-    cam = read_json(Path(dataset) / "camera.json")
-    return int(cam["width"]), int(cam["height"])
-
-
 @click.command("composite")
 @click.argument("dataset", type=click.Path(file_okay=False))
 @click.option("--background", required=True, type=click.Path(dir_okay=False), help="Background image (resized).")
@@ -117,17 +89,16 @@ def composite_cmd(dataset, background, out):
     """Composite every instance's matte over a new background (TOM-Net: C = (1-m)B + m rho B(p + flow))."""
     from tqdm import tqdm
 
+    from . import bop
     from .io import write_png
 
-    W, H = dataset_size(dataset)
-    B = load_background(background, W, H)
-    insts = instances(dataset)
+    insts = dataset_instances(dataset)
+    B = load_background(background, insts[0].width, insts[0].height)
     out = Path(out)
     for inst in tqdm(insts, desc="composite", unit="inst"):
-        flow, _, rho, mask = read_matte(inst)
-        C = composite(B, flow, rho, mask)
-        name = f"{inst['split']}_{inst['dir'].name}_{inst['im_id']:06d}_{inst['k']:06d}.png"
-        write_png(out / name, (np.clip(C, 0, 1) * 255 + 0.5).astype(np.uint8))
+        m = bop.read_matte(inst)
+        C = composite(B, m.flow, m.rho, m.mask)
+        write_png(out / f"{inst.name.replace('/', '_')}.png", (np.clip(C, 0, 1) * 255 + 0.5).astype(np.uint8))
     click.echo(f"composited {len(insts)} instances over {background}; wrote {out}")
 
 
@@ -143,49 +114,57 @@ def combined_rgb(path) -> np.ndarray:
     return np.stack([ch[pick[c]] for c in "RGB"], -1)
 
 
+def calibration_view(dataset, inst, out_dir, rho_samples: int, screen_image):
+    """The calibration job that renders instance `inst` alone over `screen_image` shown on its screen."""
+    from . import bop
+    from .render import MatteView
+
+    rfa = inst.rfa
+    return MatteView(
+        mesh_path=str(bop.model_path(dataset, inst.obj_id)), R=inst.R.tolist(), t=inst.t.tolist(),
+        K=inst.K.tolist(), width=inst.width, height=inst.height, out_dir=str(out_dir),
+        screen_depth=float(rfa["screen_depth_mm"]), ior=float(rfa["ior"]), subpixel=int(rfa["code"]["subpixel"]),
+        margin=int(rfa["code"]["margin"]), rho_samples=rho_samples, screen_images=[str(screen_image)])
+
+
+def compare_with_render(inst, frames_dir: Path, background: np.ndarray) -> dict:
+    """PSNR / SSIM of the matte's composite over `background` against the Blender render in `frames_dir`, inside
+    the object's box (and its mask) within the rendered region."""
+    from . import bop
+    from .io import read_json
+
+    man = read_json(frames_dir / "manifest.json")
+    x0, y0, x1, y1 = man["roi"]
+    ref = combined_rgb(frames_dir / man["screen_images"][0]["file"])
+    m = bop.read_matte(inst)
+    C = composite(background, m.flow, m.rho, m.mask)[y0:y1, x0:x1]
+    bx, by, bw, bh = inst.info["bbox_obj"]
+    sx0, sy0 = max(bx, x0) - x0, max(by, y0) - y0
+    sx1, sy1 = min(bx + bw + 1, x1) - x0, min(by + bh + 1, y1) - y0
+    a, b = C[sy0:sy1, sx0:sx1], ref[sy0:sy1, sx0:sx1]
+    inside = m.mask[y0:y1, x0:x1][sy0:sy1, sx0:sx1]
+    return {"split": inst.split, "im_id": inst.im_id, "k": inst.gt_index, "obj_id": inst.obj_id,
+            "psnr_box": psnr(a, b), "ssim_box": ssim(a, b),
+            "psnr_mask": psnr(a[inside], b[inside]) if inside.any() else float("nan")}
+
+
 def validate(dataset, background, max_instances: int | None = None, rho_samples: int = 128,
-             threads: int = 0, progress: bool = True) -> list[dict]:
+             threads: int = 0) -> list[dict]:
     """Blender render of each object over `background` vs the composite of its dataset matte."""
-    from .io import read_json, to_unit_float, write_png
-    from .render import MatteView, render_calibration
+    from .io import to_unit_float, write_png
+    from .render import render_calibration
 
     dataset = Path(dataset)
-    W, H = dataset_size(dataset)
-    B = load_background(background, W, H)
-    insts = instances(dataset)[:max_instances]
+    insts = dataset_instances(dataset)[:max_instances]
+    B = load_background(background, insts[0].width, insts[0].height)
     with tempfile.TemporaryDirectory(prefix="mr_validate_") as tmp:
         tmp = Path(tmp)
         bg8 = (np.clip(B, 0, 1) * 255 + 0.5).astype(np.uint8)   # the screen shows these values exactly
         write_png(tmp / "background.png", bg8)
-        Bq = to_unit_float(bg8)
-        views = []
-        for j, inst in enumerate(insts):
-            g, r = inst["gt"], inst["rfa"]
-            views.append(MatteView(
-                mesh_path=str(dataset / "models" / f"obj_{g['obj_id']:06d}.ply"),
-                R=np.reshape(g["cam_R_m2c"], (3, 3)).tolist(), t=list(g["cam_t_m2c"]),
-                K=np.reshape(inst["K"], (3, 3)).tolist(), width=W, height=H, out_dir=str(tmp / f"v{j}"),
-                screen_depth=float(r["screen_depth_mm"]), ior=float(r["ior"]),
-                subpixel=int(r["code"]["subpixel"]), margin=int(r["code"]["margin"]), rho_samples=rho_samples,
-                extra={"screen_images": [str(tmp / "background.png")]}))
+        views = [calibration_view(dataset, inst, tmp / f"v{j}", rho_samples, tmp / "background.png")
+                 for j, inst in enumerate(insts)]
         render_calibration(views, threads=threads)
-        rows = []
-        for j, inst in enumerate(insts):
-            man = read_json(tmp / f"v{j}" / "manifest.json")
-            x0, y0, x1, y1 = man["roi"]
-            ref = combined_rgb(tmp / f"v{j}" / man["screen_images"][0]["file"])
-            flow, _, rho, mask = read_matte(inst)
-            C = composite(Bq, flow, rho, mask)[y0:y1, x0:x1]
-            bx, by, bw, bh = inst["info"]["bbox_obj"]
-            # the object's box, inside the rendered ROI
-            sx0, sy0 = max(bx, x0) - x0, max(by, y0) - y0
-            sx1, sy1 = min(bx + bw + 1, x1) - x0, min(by + bh + 1, y1) - y0
-            a, b = C[sy0:sy1, sx0:sx1], ref[sy0:sy1, sx0:sx1]
-            m = mask[y0:y1, x0:x1][sy0:sy1, sx0:sx1]
-            rows.append({"split": inst["split"], "im_id": inst["im_id"], "k": inst["k"],
-                         "obj_id": inst["gt"]["obj_id"], "psnr_box": psnr(a, b), "ssim_box": ssim(a, b),
-                         "psnr_mask": psnr(a[m], b[m]) if m.any() else float("nan")})
-    return rows
+        return [compare_with_render(inst, tmp / f"v{j}", to_unit_float(bg8)) for j, inst in enumerate(insts)]
 
 
 @click.command("validate")

@@ -23,12 +23,11 @@ from pathlib import Path
 import click
 import numpy as np
 
+from . import bop
 from .config import DatasetConfig, load_config
 from .errors import InputError
 
-DEPTH_SCALE = 0.1      # mm per depth PNG unit (docs/FORMATS.md)
-SCENE_ID = 0
-MAP_DIRS = ("rgb", "depth", "mask", "mask_visib", "flow", "rho", "xyz")
+SCENE_ID = 0           # every rendered split is one scene folder
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,7 +37,7 @@ class Task:
 
 
 def scene_dir(out, split: str) -> Path:
-    return Path(out) / split / f"{SCENE_ID:06d}"
+    return bop.scene_path(out, split, SCENE_ID)
 
 
 def part_path(out, task: Task) -> Path:
@@ -107,125 +106,132 @@ class Renderer:
 
     def __init__(self, cfg: DatasetConfig, out, models, threads: int = 0):
         from . import scene as sc
+        from .backgrounds import BackgroundSource
 
         self.cfg, self.out, self.threads = cfg, Path(out), threads
         self.models = {m.obj_id: m for m in models}
         self.geoms = {m.obj_id: sc.model_geom(m.mesh) for m in models}
-        self.bg_paths = None
-        if cfg.render.backgrounds == "dir":
-            d = Path(cfg.render.backgrounds_dir)
-            self.bg_paths = sorted(p for p in d.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
-            if not self.bg_paths:
-                raise InputError(d, "backgrounds_dir holds no .jpg/.png images")
+        self.backgrounds = BackgroundSource(cfg.render.backgrounds_dir if cfg.render.backgrounds == "dir" else None)
 
     def mesh_path(self, obj_id: int) -> str:
-        return str(self.out / "models" / f"obj_{obj_id:06d}.ply")
+        return str(bop.model_path(self.out, obj_id))
+
+    def jobs(self, s, work: Path):
+        """The Blender jobs of one sampled scene: its SceneImage (background written to `work`) and one MatteView
+        per instance."""
+        from .io import write_png
+        from .render import MatteView, SceneImage, SceneObject
+
+        cfg, cam = self.cfg, self.cfg.camera
+        bg = self.backgrounds.srgb(cam.width, cam.height, np.random.default_rng(s.background_seed))
+        write_png(work / "background.png", (bg * 255 + 0.5).astype(np.uint8))
+        image = SceneImage(
+            out_dir=str(work), K=cam.K, width=cam.width, height=cam.height, screen_depth=s.screen_depth,
+            background=str(work / "background.png"), margin=cfg.render.code_margin, world_color=s.world_color,
+            world_strength=s.world_strength, lights=s.lights, distractors=s.distractors,
+            objects=[SceneObject(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, ior=self.models[i.obj_id].ior)
+                     for i in s.instances],
+            rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise, seed=s.background_seed % 65536)
+        views = [MatteView(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, K=cam.K, width=cam.width,
+                           height=cam.height, out_dir=str(work / f"matte_{k}"), screen_depth=s.screen_depth,
+                           ior=self.models[i.obj_id].ior, subpixel=cfg.render.code_subpixel,
+                           margin=cfg.render.code_margin, rho_samples=cfg.render.rho_samples)
+                 for k, i in enumerate(s.instances)]
+        return image, views
 
     def render_chunk(self, tasks: list[Task]) -> list[dict]:
         from . import scene as sc
-        from .io import write_png
-        from .render import MatteView, render_calibration, run_blender_script
+        from .render import render_calibration, run_blender_script
 
-        cfg, cam = self.cfg, self.cfg.camera
         work = {t: work_dir(self.out, t) for t in tasks}
         scenes, images, views = {}, [], []
         for t in tasks:
             shutil.rmtree(work[t], ignore_errors=True)
             work[t].mkdir(parents=True)
-            s = sc.sample_scene(cfg, self.geoms, cfg.splits[t.split].seed, t.im_id)
-            scenes[t] = s
-            W, H = cam.width, cam.height
-            bg = (sc.procedural_background(s.background_seed, W, H) if self.bg_paths is None
-                  else sc.photo_background(self.bg_paths, s.background_seed, W, H))
-            write_png(work[t] / "background.png", (bg * 255 + 0.5).astype(np.uint8))
-            images.append({
-                "out_dir": str(work[t]), "K": cam.K, "width": W, "height": H, "screen_depth": s.screen_depth,
-                "background": str(work[t] / "background.png"), "margin": cfg.render.code_margin,
-                "world_color": s.world_color, "world_strength": s.world_strength,
-                "lights": [dataclasses.asdict(L) for L in s.lights],
-                "objects": [{"mesh_path": self.mesh_path(i.obj_id), "R": i.R, "t": i.t,
-                             "ior": self.models[i.obj_id].ior} for i in s.instances],
-                "distractors": [dataclasses.asdict(d) for d in s.distractors],
-                "rgb_samples": cfg.render.rgb_samples, "denoise": cfg.render.denoise,
-                "seed": s.background_seed % 65536})
-            for k, i in enumerate(s.instances):
-                views.append(MatteView(
-                    mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, K=cam.K, width=W, height=H,
-                    out_dir=str(work[t] / f"matte_{k}"), screen_depth=s.screen_depth,
-                    ior=self.models[i.obj_id].ior, subpixel=cfg.render.code_subpixel,
-                    margin=cfg.render.code_margin, rho_samples=cfg.render.rho_samples))
-        res = run_blender_script("render_scene.py", {"images": images}, threads=self.threads)
-        render_calibration(views, threads=self.threads)
+            scenes[t] = sc.sample_scene(self.cfg, self.geoms, self.cfg.splits[t.split].seed, t.im_id)
+            image, image_views = self.jobs(scenes[t], work[t])
+            images.append(image)
+            views += image_views
+        # Job files inside the first image's work folder: removed with it, also after a killed run.
+        jobs = work[tasks[0]] / "jobs"
+        res = run_blender_script("render_scene.py", {"images": [dataclasses.asdict(i) for i in images]},
+                                 threads=self.threads, work_dir=jobs)
+        render_calibration(views, threads=self.threads, work_dir=jobs)
         blender = res.get("blender", "")
         return [self.write_image(t, scenes[t], work[t], blender) for t in tasks]
 
     def write_image(self, task: Task, s, work: Path, blender: str) -> dict:
-        from .decode import decode_folder
-        from .graycode import CodeSpace  # noqa: F401  (code dict comes from the manifest)
-        from .io import read_json, write_exr, write_flow_exr, write_gray_exr, write_json, write_png
+        """RGB, depth and every instance's files of one rendered image; its record (written last) marks it done."""
+        from .io import write_json, write_png
 
-        cfg, cam = self.cfg, self.cfg.camera
         d = scene_dir(self.out, task.split)
         raw = dict(np.load(work / "raw.npz"))
         idx, pos = raw["index"], raw["position"]
-        name = f"{task.im_id:06d}"
         rgb = np.clip(raw["rgb"], 0, 1)
-        write_png(d / "rgb" / f"{name}.png", (rgb * 255 + 0.5).astype(np.uint8))
+        write_png(bop.map_path(d, "rgb", task.im_id), (rgb * 255 + 0.5).astype(np.uint8))
         body = idx > 0
         z = np.where(body, pos[..., 2], 0.0)
-        depth = np.clip(np.rint(z / DEPTH_SCALE), 0, 65535).astype(np.uint16)
-        write_png(d / "depth" / f"{name}.png", depth)
+        write_png(bop.map_path(d, "depth", task.im_id),
+                  np.clip(np.rint(z / bop.DEPTH_SCALE), 0, 65535).astype(np.uint16))
         gt, info, rfa = [], [], []
         for k, inst in enumerate(s.instances):
-            kn = f"{name}_{k:06d}"
-            a_idx = raw.get(f"amodal_index_{k}", idx)
-            a_pos = raw.get(f"amodal_position_{k}", pos)
-            mask = a_idx == k + 1
-            visib = idx == k + 1
-            write_png(d / "mask" / f"{kn}.png", mask.astype(np.uint8) * 255)
-            write_png(d / "mask_visib" / f"{kn}.png", visib.astype(np.uint8) * 255)
-            xyz = to_model_xyz(a_pos, inst.R, inst.t, mask)
-            write_exr(d / "xyz" / f"{kn}.exr", {"R": xyz[..., 0], "G": xyz[..., 1], "B": xyz[..., 2]})
-            frames = work / f"matte_{k}"
-            matte = decode_folder(frames)
-            man = read_json(frames / "manifest.json")
-            write_flow_exr(d / "flow" / f"{kn}.exr", matte.flow, matte.valid)
-            write_gray_exr(d / "rho" / f"{kn}.exr", np.clip(matte.rho, 0.0, 1.0))
-            m = self.models[inst.obj_id]
-            gt.append({"cam_R_m2c": [float(x) for x in np.ravel(inst.R)],
-                       "cam_t_m2c": [float(x) for x in inst.t], "obj_id": int(inst.obj_id)})
-            info.append(gt_info(mask, visib, body, *amodal_extent(mask, cam.K, inst.R, inst.t, m.mesh)))
-            rfa.append({"obj_id": int(inst.obj_id), "screen_depth_mm": float(s.screen_depth), "ior": m.ior,
-                        "code": man["code"],
-                        "renderer": {"engine": "CYCLES", "blender": blender,
-                                     "code_samples": int(man.get("renderer", {}).get("code_samples", 1)),
-                                     "rho_samples": cfg.render.rho_samples, "bsdf_code": "refraction",
-                                     "bsdf_rho": "glass", "rgb_samples": cfg.render.rgb_samples,
-                                     "denoise": cfg.render.denoise},
-                        "valid_px": int((matte.valid & matte.mask).sum())})
+            entries = self.write_instance(d, task.im_id, k, inst, raw, work / f"matte_{k}", s.screen_depth, blender)
+            for out, entry in zip((gt, info, rfa), entries):
+                out.append(entry)
+        cam = self.cfg.camera
         record = {"im_id": task.im_id, "scene_gt": gt, "scene_gt_info": info, "scene_rfa": rfa,
-                  "scene_camera": {"cam_K": [float(x) for x in np.ravel(cam.K)], "depth_scale": DEPTH_SCALE}}
+                  "scene_camera": {"cam_K": [float(x) for x in np.ravel(cam.K)], "depth_scale": bop.DEPTH_SCALE}}
         write_json(part_path(self.out, task), record, indent=None)  # last: marks the image done
         shutil.rmtree(work, ignore_errors=True)
         return record
+
+    def write_instance(self, d: Path, im_id: int, k: int, inst, raw: dict, frames: Path, screen_depth: float,
+                       blender: str):
+        """Masks, xyz and the decoded matte of instance k; returns its scene_gt, scene_gt_info, scene_rfa entries."""
+        from .decode import decode_folder
+        from .io import read_json, write_flow_exr, write_gray_exr, write_png, write_rgb_exr
+
+        cfg, K = self.cfg, self.cfg.camera.K
+        idx, pos = raw["index"], raw["position"]
+        mask = raw.get(f"amodal_index_{k}", idx) == k + 1
+        visib = idx == k + 1
+        write_png(bop.map_path(d, "mask", im_id, k), mask.astype(np.uint8) * 255)
+        write_png(bop.map_path(d, "mask_visib", im_id, k), visib.astype(np.uint8) * 255)
+        write_rgb_exr(bop.map_path(d, "xyz", im_id, k),
+                      to_model_xyz(raw.get(f"amodal_position_{k}", pos), inst.R, inst.t, mask))
+        matte = decode_folder(frames)
+        man = read_json(frames / "manifest.json")
+        write_flow_exr(bop.map_path(d, "flow", im_id, k), matte.flow, matte.valid)
+        write_gray_exr(bop.map_path(d, "rho", im_id, k), np.clip(matte.rho, 0.0, 1.0))
+        m = self.models[inst.obj_id]
+        gt = {"cam_R_m2c": [float(x) for x in np.ravel(inst.R)], "cam_t_m2c": [float(x) for x in inst.t],
+              "obj_id": int(inst.obj_id)}
+        info = gt_info(mask, visib, idx > 0, *amodal_extent(mask, K, inst.R, inst.t, m.mesh))
+        code_samples = int(man.get("renderer", {}).get("code_samples", 1))
+        rfa = {"obj_id": int(inst.obj_id), "screen_depth_mm": float(screen_depth), "ior": m.ior, "code": man["code"],
+               "renderer": {"engine": "CYCLES", "blender": blender, "code_samples": code_samples,
+                            "rho_samples": cfg.render.rho_samples, "bsdf_code": "refraction", "bsdf_rho": "glass",
+                            "rgb_samples": cfg.render.rgb_samples, "denoise": cfg.render.denoise},
+               "valid_px": int((matte.valid & matte.mask).sum())}
+        return gt, info, rfa
 
 
 # -------------------------------------------------------------------------------------------- JSONs
 def camera_json(cfg: DatasetConfig) -> dict:
     c = cfg.camera
-    return {"cx": c.cx, "cy": c.cy, "depth_scale": DEPTH_SCALE, "fx": c.fx, "fy": c.fy,
-            "height": c.height, "width": c.width}
+    return bop.camera_json(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
 
 
 def read_records(out, split: str) -> dict[int, dict]:
     parts = scene_dir(out, split) / ".parts"
     recs = {}
     for p in sorted(parts.glob("[0-9]*.json")) if parts.is_dir() else []:
-        try:
+        try:   # records are written atomically: an unreadable one is damage, not a killed run
             r = json.loads(p.read_text())
-        except json.JSONDecodeError:
-            continue  # cannot happen with atomic writes; such an image is simply not done
-        recs[int(r["im_id"])] = r
+            recs[int(r["im_id"])] = r
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise InputError(p, "damaged image record; delete it and rerun with --resume to render that image "
+                                "again") from None
     return recs
 
 
@@ -262,9 +268,8 @@ def _write_scene_jsons(out, cfg: DatasetConfig) -> dict[str, int]:
         d = scene_dir(out, split)
         if not recs:
             continue
+        bop.write_scene_jsons(d, recs)
         keys = sorted(recs)
-        for name in ("scene_gt", "scene_gt_info", "scene_camera", "scene_rfa"):
-            write_json(d / f"{name}.json", {str(i): recs[i][name] for i in keys})
         if split == "test":
             for i in keys:
                 ids = [g["obj_id"] for g, inf in zip(recs[i]["scene_gt"], recs[i]["scene_gt_info"])
@@ -280,7 +285,7 @@ def _clean_temp_files(out, splits) -> None:
     """Remove temporaries a killed run left (atomic writers' hidden names, the .work folder)."""
     for split in splits:
         d = scene_dir(out, split)
-        for sub in MAP_DIRS + (".parts", ""):
+        for sub in bop.MAP_DIRS + (".parts", ""):
             folder = d / sub if sub else d
             if folder.is_dir():
                 for p in folder.glob(".*.*"):

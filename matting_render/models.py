@@ -18,7 +18,6 @@ import numpy as np
 
 from .config import UNITS_TO_MM, DatasetConfig
 from .errors import InputError
-from .io import atomic_target, write_json
 
 SECTIONS = 96           # segments around the axis of revolution
 FILLET_MM = 1.2         # corner rounding of the profiles
@@ -267,22 +266,11 @@ def model_info(m: Model) -> dict:
     return info
 
 
-def ply_path(models_dir, obj_id: int) -> Path:
-    return Path(models_dir) / f"obj_{obj_id:06d}.ply"
-
-
 def write_models(cfg: DatasetConfig, out_dir) -> list[Model]:
     """Write models/obj_XXXXXX.ply, models_info.json and objects.yaml under `out_dir`; return the models."""
-    import yaml
-    from trimesh.exchange.ply import export_ply
+    from . import bop
 
-    models_dir = Path(out_dir) / "models"
     models = build_models(cfg)
-    for m in models:
-        with atomic_target(ply_path(models_dir, m.obj_id)) as tmp:
-            tmp.write_bytes(export_ply(m.mesh, encoding="binary", vertex_normal=True))
-    write_json(models_dir / "models_info.json", {str(m.obj_id): model_info(m) for m in models})
-    objects = {m.obj_id: {"name": m.name, "source": m.source, "ior": m.ior} for m in models}
-    with atomic_target(models_dir / "objects.yaml") as tmp:
-        tmp.write_text(yaml.safe_dump(objects, sort_keys=True))
+    bop.write_models(out_dir, {m.obj_id: m.mesh for m in models}, {m.obj_id: model_info(m) for m in models},
+                     {m.obj_id: {"name": m.name, "source": m.source, "ior": m.ior} for m in models})
     return models

@@ -35,51 +35,41 @@ def _fit(img: np.ndarray, size: int) -> np.ndarray:
     return canvas
 
 
-def instance_panels(scene_dir: Path, im_id: int, k: int, info: dict, model_info: dict, size: int = 128) -> list:
-    """The six panels (uint8 RGB, size x size) of instance k of image im_id."""
+def instance_panels(inst, model_info: dict, size: int = 128) -> list:
+    """The six panels (uint8 RGB, size x size) of one instance (bop.Instance)."""
+    from . import bop
     from .flowviz import flow_to_color
-    from .io import read_exr, read_flow_exr, read_gray_exr, read_image
+    from .io import read_image
 
-    n, kn = f"{im_id:06d}", f"{im_id:06d}_{k:06d}"
-    rgb = read_image(scene_dir / "rgb" / f"{n}.png")
-    H, W = rgb.shape[:2]
-    x0, y0, x1, y1 = crop_box(info, W, H)
+    rgb = bop.read_rgb(inst)
+    x0, y0, x1, y1 = crop_box(inst.info, inst.width, inst.height)
     crop = (slice(y0, y1), slice(x0, x1))
-    flow, valid = read_flow_exr(scene_dir / "flow" / f"{kn}.exr")
-    rho = read_gray_exr(scene_dir / "rho" / f"{kn}.exr")
-    mask = read_image(scene_dir / "mask" / f"{kn}.png")
-    visib = read_image(scene_dir / "mask_visib" / f"{kn}.png")
-    xyz = read_exr(scene_dir / "xyz" / f"{kn}.exr")
-    xyz = np.stack([xyz["R"], xyz["G"], xyz["B"]], -1)
+    m = bop.read_matte(inst)
+    mask = read_image(inst.path("mask"))
+    visib = read_image(inst.path("mask_visib"))
+    xyz = bop.read_xyz(inst)
     lo = np.array([model_info["min_x"], model_info["min_y"], model_info["min_z"]])
     ext = np.array([model_info["size_x"], model_info["size_y"], model_info["size_z"]])
-    xyz_img = np.where((mask > 0)[..., None], np.clip((xyz - lo) / ext, 0, 1), 1.0)
-    m = mask[crop] > 0
-    fl = flow_to_color(flow[crop], valid[crop] & m | ~m)   # outside the object: white (zero flow)
-    return [_fit(p, size) for p in (rgb[crop], fl, (np.clip(rho[crop], 0, 1) * 255).astype(np.uint8),
+    xyz_img = np.where(m.mask[..., None], np.clip((xyz - lo) / ext, 0, 1), 1.0)
+    inside = m.mask[crop]
+    fl = flow_to_color(m.flow[crop], m.valid[crop] & inside | ~inside)   # outside the object: white (zero flow)
+    return [_fit(p, size) for p in (rgb[crop], fl, (np.clip(m.rho[crop], 0, 1) * 255).astype(np.uint8),
                                     mask[crop], visib[crop], (xyz_img[crop] * 255 + 0.5).astype(np.uint8))]
 
 
 def contact_sheet(dataset, max_instances: int = 24, size: int = 128) -> np.ndarray:
     """Stack instance rows of every split (train_pbr first), at most `max_instances` rows."""
-    from .io import read_json
+    from . import bop
 
-    dataset = Path(dataset)
-    minfo = read_json(dataset / "models" / "models_info.json")
+    insts = bop.instances(dataset)[:max_instances]
+    if not insts:
+        raise InputError(dataset, "no rendered instances (SPLIT/SCENE/scene_gt.json) found")
+    minfo = bop.read_models_info(dataset)
     rows = []
-    for split in ("train_pbr", "test"):
-        for sd in sorted((dataset / split).glob("[0-9]" * 6)) if (dataset / split).is_dir() else []:
-            infos = read_json(sd / "scene_gt_info.json")
-            gts = read_json(sd / "scene_gt.json")
-            for im in sorted(infos, key=int):
-                for k, (inf, gt) in enumerate(zip(infos[im], gts[im])):
-                    if len(rows) >= max_instances:
-                        break
-                    panels = instance_panels(sd, int(im), k, inf, minfo[str(gt["obj_id"])], size)
-                    gap = np.full((size, 4, 3), 255, np.uint8)
-                    rows.append(np.concatenate(sum(([p, gap] for p in panels), [])[:-1], axis=1))
-    if not rows:
-        raise InputError(dataset, "no rendered instances (scene_gt_info.json) found")
+    for inst in insts:
+        panels = instance_panels(inst, minfo[inst.obj_id], size)
+        gap = np.full((size, 4, 3), 255, np.uint8)
+        rows.append(np.concatenate(sum(([p, gap] for p in panels), [])[:-1], axis=1))
     gap = np.full((4, rows[0].shape[1], 3), 255, np.uint8)
     return np.concatenate(sum(([r, gap] for r in rows), [])[:-1], axis=0)
 

@@ -4,104 +4,53 @@ The core, `evaluate_estimates`, takes estimates as plain data (dicts with scene_
 time) and computes what bop_toolkit's eval_bop19_pose.py computes (n_top = -1, VSD delta 15 mm, taus and
 thresholds 0.05..0.50 d, MSSD 0.05..0.50 d, MSPD 5..50 px at 640 px width, greedy matching by score, recall pooled
 over the dataset), plus ADD(-S) accuracy at 0.02 / 0.05 / 0.1 d, rotation / translation error statistics and the
-keypoint MAE. The command wraps it around a trained `reflow6d.infer.Predictor`.
+keypoint MAE. The command wraps it around a trained `reflow6d.infer.Predictor`. The dataset is read through
+`matting_render.bop`.
 """
 from __future__ import annotations
 
-import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
 import numpy as np
 
+from matting_render import bop
 from matting_render.errors import InputError
 from matting_render.io import read_image, read_json, write_json, write_png
 
 from . import metrics as M
 
+KINDS = ("mssd", "mspd", "ad", "add", "adi", "te")   # the per-GT errors scored besides VSD
+
 # ------------------------------------------------------------------------------------------------- dataset
-
-
-def _int_keys(d: dict) -> dict:
-    return {int(k): v for k, v in d.items()}
 
 
 def load_models(dataset_dir, obj_ids=None) -> tuple[dict, dict]:
     """(models_info {obj_id: dict}, meshes {obj_id: (vertices, faces)}) from DATASET/models/."""
-    import trimesh
-
-    models_dir = Path(dataset_dir) / "models"
-    info = _int_keys(read_json(models_dir / "models_info.json"))
+    info = bop.read_models_info(dataset_dir)
     meshes = {}
     for obj_id in sorted(info if obj_ids is None else obj_ids):
-        if obj_id not in info:
-            raise InputError(models_dir / "models_info.json", f"no entry for obj_id {obj_id}")
-        p = models_dir / f"obj_{obj_id:06d}.ply"
-        if not p.is_file():
-            raise InputError(p, "file not found")
-        m = trimesh.load(p, force="mesh", process=False)
+        bop.model_info(info, obj_id, dataset_dir)
+        m = bop.read_model(dataset_dir, obj_id)
         meshes[obj_id] = (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
     return info, meshes
 
 
-def object_names(dataset_dir) -> dict:
-    """obj_id -> name from models/objects.yaml when present (else empty)."""
-    p = Path(dataset_dir) / "models" / "objects.yaml"
-    if not p.is_file():
-        return {}
-    import yaml
-
-    data = yaml.safe_load(p.read_text()) or {}
-    if isinstance(data, dict) and "objects" in data:
-        data = data["objects"]
-    names = {}
-    items = data.items() if isinstance(data, dict) else enumerate(data, 1)
-    for k, v in items:
-        if isinstance(v, dict):
-            k = v.get("obj_id", k)
-            v = v.get("name", "")
-        try:
-            names[int(k)] = str(v)
-        except (TypeError, ValueError):
-            continue
-    return names
-
-
-def load_scenes(dataset_dir, split) -> dict:
-    """scene_id -> {"dir", "gt", "info", "camera"} (JSON keys as ints) for every scene folder of the split."""
-    split_dir = Path(dataset_dir) / split
-    if not split_dir.is_dir():
-        raise InputError(split_dir, "split folder not found")
-    scenes = {}
-    for d in sorted(split_dir.iterdir()):
-        if not (d.is_dir() and d.name.isdigit()):
-            continue
-        info_p = d / "scene_gt_info.json"
-        scenes[int(d.name)] = {
-            "dir": d,
-            "gt": _int_keys(read_json(d / "scene_gt.json")),
-            "info": _int_keys(read_json(info_p)) if info_p.is_file() else {},
-            "camera": _int_keys(read_json(d / "scene_camera.json")),
-        }
-    if not scenes:
-        raise InputError(split_dir, "no scene folders (000000, ...) found")
-    return scenes
-
-
 def load_targets(dataset_dir, split, scenes, targets_filename="test_targets_bop19.json") -> tuple[list, str]:
     """BOP targets [{scene_id, im_id, obj_id, inst_count}]: the targets file for split 'test' when it exists,
-    else derived from the GT as BOP derives it (instances with visib_fract >= 0.1)."""
+    else derived from the GT as BOP derives it (instances with visib_fract >= 0.1). `scenes`: bop.read_split."""
     p = Path(dataset_dir) / targets_filename
     if split == "test" and p.is_file():
         targets = read_json(p)
         return [t for t in targets if t["scene_id"] in scenes], str(p)
     targets = []
     for scene_id, sc in scenes.items():
-        for im_id, gts in sorted(sc["gt"].items()):
+        for im_id, gts in sorted(sc.gt.items()):
             counts = {}
             for gt_id, gt in enumerate(gts):
-                vf = sc["info"].get(im_id, [{}] * len(gts))[gt_id].get("visib_fract", 1.0)
+                vf = sc.gt_info.get(im_id, [{}] * len(gts))[gt_id].get("visib_fract", 1.0)
                 if vf >= 0.1:
                     counts[gt["obj_id"]] = counts.get(gt["obj_id"], 0) + 1
             targets += [{"scene_id": scene_id, "im_id": im_id, "obj_id": o, "inst_count": c}
@@ -109,29 +58,14 @@ def load_targets(dataset_dir, split, scenes, targets_filename="test_targets_bop1
     return targets, "derived from scene_gt_info (visib_fract >= 0.1)"
 
 
-def image_path(scene_dir: Path, kind: str, im_id: int) -> Path:
-    for ext in (".png", ".jpg", ".tif"):
-        p = scene_dir / kind / f"{im_id:06d}{ext}"
-        if p.is_file():
-            return p
-    return scene_dir / kind / f"{im_id:06d}.png"
-
-
-def cam_K(cam: dict) -> np.ndarray:
-    return np.asarray(cam["cam_K"], np.float64).reshape(3, 3)
-
-
 def gt_pose(gt: dict) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(gt["cam_R_m2c"], np.float64).reshape(3, 3), np.asarray(gt["cam_t_m2c"], np.float64).reshape(3)
 
 
-def _image_width(dataset_dir, scenes) -> int | None:
-    p = Path(dataset_dir) / "camera.json"
-    if p.is_file():
-        w = read_json(p).get("width")
-        if w:
-            return int(w)
-    return None
+def _image_width(camera: dict) -> int | None:
+    """Image width from camera.json (as bop.read_camera gives it), None when it has none."""
+    w = camera.get("width")
+    return int(w) if w else None
 
 
 def _gt_valid(gts, infos, im_targets: dict, visib_gt_min: float) -> list[bool]:
@@ -153,11 +87,231 @@ def _gt_valid(gts, infos, im_targets: dict, visib_gt_min: float) -> list[bool]:
 # ------------------------------------------------------------------------------------------------- core
 
 
+@dataclass(frozen=True)
+class _Model:
+    """What scoring needs of one object."""
+
+    info: dict
+    mesh: tuple                  # (vertices (n, 3) mm, faces)
+    syms: list                   # M.get_symmetry_transformations
+    keypoints: np.ndarray
+
+    @property
+    def diameter(self) -> float:
+        return float(self.info["diameter"])
+
+    @property
+    def pts(self) -> np.ndarray:
+        return self.mesh[0]
+
+
+@dataclass
+class _ImageView:
+    """One target image: its GT, camera, which GTs count, the width MSPD is scaled by, the test depth (mm, None
+    when VSD is off or the image has none) and the depth renders of its poses (filled lazily)."""
+
+    scene_id: int
+    im_id: int
+    gts: list
+    K: np.ndarray
+    valid: list
+    width: int
+    depth: np.ndarray | None
+    renders: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Scores:
+    """Everything the summaries are computed from: match groups per error kind and per VSD tau (one group per
+    image and object), and one record per valid GT with the errors of the estimate paired with it."""
+
+    groups: dict
+    vsd_groups: list
+    pairs: list = field(default_factory=list)
+
+
 def _stats(values) -> dict:
     v = np.asarray([x for x in values if np.isfinite(x)], np.float64)
     if not v.size:
         return {"mean": None, "median": None, "max": None, "n": 0}
     return {"mean": float(v.mean()), "median": float(np.median(v)), "max": float(v.max()), "n": int(v.size)}
+
+
+def _load_models(dataset_dir, obj_ids, max_sym_disc_step) -> dict[int, _Model]:
+    models_info, meshes = load_models(dataset_dir, obj_ids)
+    return {o: _Model(models_info[o], meshes[o], M.get_symmetry_transformations(models_info[o], max_sym_disc_step),
+                      M.model_keypoints(models_info[o])) for o in obj_ids}
+
+
+def _estimates_by_key(estimates) -> dict:
+    """(scene_id, im_id, obj_id) -> [(index in `estimates`, estimate)] in input order."""
+    out: dict = {}
+    for i, e in enumerate(estimates):
+        out.setdefault((int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"])), []).append((i, e))
+    return out
+
+
+def _targets_by_image(targets) -> dict:
+    """(scene_id, im_id) -> {obj_id: inst_count}."""
+    out: dict = {}
+    for t in targets:
+        out.setdefault((t["scene_id"], t["im_id"]), {})[t["obj_id"]] = t["inst_count"]
+    return out
+
+
+def _read_depth(scene: bop.Scene, im_id: int, camera: dict) -> np.ndarray | None:
+    """Test depth (mm) of an image (depth_scale from scene_camera.json, else camera.json), None without a file."""
+    p = bop.image_path(scene.dir, "depth", im_id)
+    if not p.is_file():
+        return None
+    scale = scene.camera[im_id].get("depth_scale", camera.get("depth_scale", 1.0))
+    return read_image(p, rgb=False).astype(np.float64) * float(scale)
+
+
+def _image_view(scene: bop.Scene, im_id: int, im_targets: dict, camera: dict, width: int | None,
+                want_depth: bool, visib_gt_min: float) -> _ImageView:
+    """The image's view for scoring; its depth is read when VSD is wanted or the width is unknown."""
+    gts = scene.gt.get(im_id)
+    if gts is None:
+        raise InputError(scene.json_path("scene_gt"), f"no GT for image {im_id} listed in the targets")
+    K = scene.K(im_id)
+    valid = _gt_valid(gts, scene.gt_info.get(im_id, []), im_targets, visib_gt_min)
+    depth = _read_depth(scene, im_id, camera) if want_depth or width is None else None
+    if width is None:
+        width = depth.shape[1] if depth is not None else read_image(bop.image_path(scene.dir, "rgb", im_id)).shape[1]
+    return _ImageView(scene.scene_id, im_id, gts, K, valid, width, depth if want_depth else None)
+
+
+def _pose_errors(R_e, t_e, R_g, t_g, K, model: _Model) -> tuple[dict, dict]:
+    """Raw errors of one estimate against one GT pose: ({kind: error}, {"re", "te", "tz", "kp"} statistics)."""
+    # The toolkit's shortcut: poses whose bounding spheres do not overlap get an infinite error.
+    overlap = np.linalg.norm(t_e - t_g) < model.diameter
+    inf = float("inf")
+    pts, syms = model.pts, model.syms
+    e = {"mssd": M.mssd(R_e, t_e, R_g, t_g, pts, syms) if overlap else inf,
+         "mspd": M.mspd(R_e, t_e, R_g, t_g, K, pts, syms),
+         "add": M.add(R_e, t_e, R_g, t_g, pts) if overlap else inf,
+         "adi": M.adi(R_e, t_e, R_g, t_g, pts) if overlap else inf,
+         "te": M.te(t_e, t_g)}
+    e["ad"] = e["adi"] if M.is_symmetric(model.info) else e["add"]
+    stats = {"re": M.re(R_e, R_g), "te": e["te"], "tz": abs(float(np.ravel(t_e)[2] - np.ravel(t_g)[2])),
+             "kp": M.keypoint_mae(R_e, t_e, R_g, t_g, K, model.keypoints, syms)}
+    return e, stats
+
+
+def _render(image: _ImageView, key, model: _Model, R, t) -> np.ndarray:
+    """Depth render (mm) of the model at (R, t) in the image, once per key."""
+    from matting_render.depth_render import render_depth
+
+    if key not in image.renders:
+        h, w = image.depth.shape
+        image.renders[key] = render_depth(model.mesh, R, t, image.K, w, h)
+    return image.renders[key]
+
+
+def _vsd_errors(image: _ImageView, model: _Model, est_id: int, R_e, t_e, g: int, vsd_delta, vsd_taus) -> list:
+    """VSD (one error per tau) of estimate `est_id` against GT `g` of the image."""
+    R_g, t_g = gt_pose(image.gts[g])
+    if not M.overlapping_sphere_projections(0.5 * model.diameter, t_e, t_g):
+        return [1.0] * len(vsd_taus)
+    depth_e = _render(image, ("est", est_id), model, R_e, t_e)
+    depth_g = _render(image, ("gt", g), model, R_g, t_g)
+    return M.vsd_from_depths(depth_e, depth_g, image.depth, image.K, vsd_delta, vsd_taus, True, model.diameter)
+
+
+def _score_estimate(image: _ImageView, model: _Model, est_id: int, est: dict, gt_ids: list, vsd_delta,
+                    vsd_taus) -> tuple[dict, list, dict]:
+    """One estimate against the image's GTs `gt_ids` of its object: ({kind: {g: normalised error}},
+    [{g: VSD error} per tau] (empty without depth), {g: statistics})."""
+    R_e = np.asarray(est["R"], np.float64).reshape(3, 3)
+    t_e = np.asarray(est["t"], np.float64).reshape(3)
+    errors = {k: {} for k in KINDS}
+    vsd = [{} for _ in vsd_taus]
+    stats = {}
+    for g in gt_ids:
+        raw, stats[g] = _pose_errors(R_e, t_e, *gt_pose(image.gts[g]), image.K, model)
+        for k in KINDS:
+            errors[k][g] = M.normalise_error(k, raw[k], model.diameter, image.width)
+        if image.depth is not None:
+            for j, v in enumerate(_vsd_errors(image, model, est_id, R_e, t_e, g, vsd_delta, vsd_taus)):
+                vsd[j][g] = v
+    return errors, vsd, stats
+
+
+def _score_object(scores: _Scores, image: _ImageView, obj_id: int, candidates: list, model: _Model, vsd_delta,
+                  vsd_taus) -> None:
+    """Score the image's estimates `candidates` [(est_id, est)] of one object: one match group per error kind
+    and tau, and a pairing record per valid GT, added to `scores`."""
+    gt_ids = [g for g, gt in enumerate(image.gts) if gt["obj_id"] == obj_id]
+    gt_valid = {g: image.valid[g] for g in gt_ids}
+    errs = {k: [] for k in KINDS}
+    vsd_errs = [[] for _ in vsd_taus]
+    stats = {}
+    for est_id, est in candidates:
+        errors, vsd, est_stats = _score_estimate(image, model, est_id, est, gt_ids, vsd_delta, vsd_taus)
+        score = float(est["score"])
+        for k in KINDS:
+            errs[k].append({"est_id": est_id, "score": score, "errors": errors[k]})
+        for j in range(len(vsd_taus)):
+            vsd_errs[j].append({"est_id": est_id, "score": score, "errors": vsd[j]})
+        stats.update({(est_id, g): s for g, s in est_stats.items()})
+    for k in KINDS:
+        scores.groups[k].append({"obj_id": obj_id, "errs": errs[k], "gt_valid": gt_valid})
+    for j in range(len(vsd_taus)):
+        scores.vsd_groups[j].append({"obj_id": obj_id, "errs": vsd_errs[j], "gt_valid": gt_valid})
+    scores.pairs += _pair_records(image, obj_id, gt_valid, errs, stats)
+
+
+def _pair_records(image: _ImageView, obj_id: int, gt_valid: dict, errs: dict, stats: dict) -> list[dict]:
+    """One record per valid GT, with the errors of the estimate paired with it (greedy by score, nearest in
+    translation, any size; est_id -1 and no errors when none is left) for the error statistics."""
+    paired = {m["gt_id"]: m["est_id"] for m in M.match_poses(errs["te"], float("inf"), gt_valid)}
+    records = []
+    for g, ok in gt_valid.items():
+        if not ok:
+            continue
+        rec = {"scene_id": image.scene_id, "im_id": image.im_id, "obj_id": obj_id, "gt_id": g,
+               "est_id": paired.get(g, -1)}
+        if g in paired:
+            eid = paired[g]
+            x = stats[(eid, g)]
+            rec.update(re_deg=x["re"], te_mm=x["te"], tz_mm=x["tz"], keypoint_mae_px=x["kp"])
+            for k in ("ad", "mssd", "mspd"):
+                rec[f"{k}_norm"] = next(r["errors"][g] for r in errs[k] if r["est_id"] == eid)
+        records.append(rec)
+    return records
+
+
+def _summary(scores: _Scores, have_vsd: bool, sel) -> dict:
+    """Recalls, AR and error statistics over the groups and pairs for which `sel` (a predicate) holds."""
+    gsel = {k: [g for g in scores.groups[k] if sel(g)] for k in KINDS}
+    vsel = [[g for g in vg if sel(g)] for vg in scores.vsd_groups]
+    out = {"n_targets": M.recall(gsel["mssd"], 1.0)[2],
+           "AR_MSSD": M.average_recall(gsel["mssd"], M.MSSD_THRESHOLDS),
+           "AR_MSPD": M.average_recall(gsel["mspd"], M.MSPD_THRESHOLDS)}
+    if have_vsd:
+        out["AR_VSD"] = float(np.mean([M.average_recall(vg, M.VSD_THRESHOLDS) for vg in vsel]))
+        out["AR"] = float(np.mean([out["AR_VSD"], out["AR_MSSD"], out["AR_MSPD"]]))
+    else:
+        out["AR_VSD"] = out["AR"] = None
+    out["ADD(-S)"] = {str(th): M.recall(gsel["ad"], th)[0] for th in M.ADDS_THRESHOLDS}
+    out["ADD"] = {str(th): M.recall(gsel["add"], th)[0] for th in M.ADDS_THRESHOLDS}
+    out["ADI"] = {str(th): M.recall(gsel["adi"], th)[0] for th in M.ADDS_THRESHOLDS}
+    ps = [p for p in scores.pairs if sel(p)]
+    out["n_missing"] = sum(p["est_id"] < 0 for p in ps)
+    for key in ("re_deg", "te_mm", "tz_mm", "keypoint_mae_px"):   # tz: depth error, the hard part
+        out[key] = _stats([p[key] for p in ps if key in p])
+    return out
+
+
+def _recall_curves(scores: _Scores, have_vsd: bool, vsd_taus) -> dict:
+    """Pooled recall at each threshold: MSSD, MSPD and (with VSD) VSD per tau."""
+    curves = {"mssd": {str(th): M.recall(scores.groups["mssd"], th)[0] for th in M.MSSD_THRESHOLDS},
+              "mspd": {str(th): M.recall(scores.groups["mspd"], th)[0] for th in M.MSPD_THRESHOLDS}}
+    if have_vsd:
+        curves["vsd"] = {str(tau): {str(th): M.recall(vg, th)[0] for th in M.VSD_THRESHOLDS}
+                         for tau, vg in zip(vsd_taus, scores.vsd_groups)}
+    return curves
 
 
 def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_filename="test_targets_bop19.json",
@@ -172,159 +326,32 @@ def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_f
     """
     from tqdm import tqdm
 
-    from matting_render.depth_render import render_depth
-
     dataset_dir = Path(dataset_dir)
-    scenes = load_scenes(dataset_dir, split)
+    scenes = bop.read_split(dataset_dir, split)
     targets, targets_source = load_targets(dataset_dir, split, scenes, targets_filename)
     obj_ids = sorted({t["obj_id"] for t in targets})
-    models_info, meshes = load_models(dataset_dir, obj_ids)
-    syms = {o: M.get_symmetry_transformations(models_info[o], max_sym_disc_step) for o in obj_ids}
-    kps = {o: M.model_keypoints(models_info[o]) for o in obj_ids}
-    cam_json = read_json(dataset_dir / "camera.json") if (dataset_dir / "camera.json").is_file() else {}
-    width = _image_width(dataset_dir, scenes)
-
-    ests_org: dict = {}
-    for i, e in enumerate(estimates):
-        ests_org.setdefault((int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"])), []).append((i, e))
-
-    by_image: dict = {}
-    for t in targets:
-        by_image.setdefault((t["scene_id"], t["im_id"]), {})[t["obj_id"]] = t["inst_count"]
-
-    kinds = ["mssd", "mspd", "ad", "add", "adi", "te"]
-    groups = {k: [] for k in kinds}
-    vsd_groups = [[] for _ in vsd_taus]
-    have_vsd = vsd
-    pairs = []  # one per valid GT: its paired estimate's errors (pairing by translation error, any size)
-
-    items = sorted(by_image.items())
+    models = _load_models(dataset_dir, obj_ids, max_sym_disc_step)
+    camera = bop.read_camera(dataset_dir)
+    width = _image_width(camera)
+    by_key = _estimates_by_key(estimates)
+    scores = _Scores({k: [] for k in KINDS}, [[] for _ in vsd_taus])
+    have_vsd = vsd          # turns False at the first image without a depth file
+    items = sorted(_targets_by_image(targets).items())
     for (scene_id, im_id), im_targets in tqdm(items, desc="evaluate", unit="img", disable=not progress):
-        sc = scenes[scene_id]
-        gts = sc["gt"].get(im_id)
-        if gts is None:
-            raise InputError(sc["dir"] / "scene_gt.json", f"no GT for image {im_id} listed in the targets")
-        infos = sc["info"].get(im_id, [])
-        cam = sc["camera"][im_id]
-        K = cam_K(cam)
-        valid = _gt_valid(gts, infos, im_targets, visib_gt_min)
-        im_w = width
-        depth_test = None
-        if have_vsd or im_w is None:
-            dp = image_path(sc["dir"], "depth", im_id)
-            if dp.is_file():
-                raw = read_image(dp, rgb=False).astype(np.float64)
-                depth_test = raw * float(cam.get("depth_scale", cam_json.get("depth_scale", 1.0)))
-                im_w = im_w or depth_test.shape[1]
-            else:
-                have_vsd = False
-        if im_w is None:
-            im_w = read_image(image_path(sc["dir"], "rgb", im_id)).shape[1]
-        gt_depth_cache: dict = {}
-
+        image = _image_view(scenes[scene_id], im_id, im_targets, camera, width, have_vsd, visib_gt_min)
+        have_vsd = have_vsd and image.depth is not None
         for obj_id, inst_count in sorted(im_targets.items()):
-            info = models_info[obj_id]
-            diam = float(info["diameter"])
-            pts = meshes[obj_id][0]
-            gt_ids = [g for g, gt in enumerate(gts) if gt["obj_id"] == obj_id]
-            gt_valid = {g: valid[g] for g in gt_ids}
-            cand = sorted(ests_org.get((scene_id, im_id, obj_id), []), key=lambda x: x[1]["score"],
+            cand = sorted(by_key.get((scene_id, im_id, obj_id), []), key=lambda x: x[1]["score"],
                           reverse=True)[:inst_count]
-            errs = {k: [] for k in kinds}
-            vsd_errs = [[] for _ in vsd_taus]
-            extra = {}
-            for est_id, est in cand:
-                R_e = np.asarray(est["R"], np.float64).reshape(3, 3)
-                t_e = np.asarray(est["t"], np.float64).reshape(3)
-                e = {k: {} for k in kinds}
-                ev = [{} for _ in vsd_taus]
-                depth_e = None
-                for g in gt_ids:
-                    R_g, t_g = gt_pose(gts[g])
-                    # The toolkit's shortcut: poses whose bounding spheres do not overlap get an infinite error.
-                    overlap = np.linalg.norm(t_e - t_g) < diam
-                    inf = float("inf")
-                    e["mssd"][g] = M.mssd(R_e, t_e, R_g, t_g, pts, syms[obj_id]) if overlap else inf
-                    e["mspd"][g] = M.mspd(R_e, t_e, R_g, t_g, K, pts, syms[obj_id])
-                    e["add"][g] = M.add(R_e, t_e, R_g, t_g, pts) if overlap else inf
-                    e["adi"][g] = M.adi(R_e, t_e, R_g, t_g, pts) if overlap else inf
-                    e["ad"][g] = e["adi"][g] if M.is_symmetric(info) else e["add"][g]
-                    e["te"][g] = M.te(t_e, t_g)
-                    extra[(est_id, g)] = {"re": M.re(R_e, R_g), "te": e["te"][g],
-                                          "tz": abs(float(np.ravel(t_e)[2] - np.ravel(t_g)[2])),
-                                          "kp": M.keypoint_mae(R_e, t_e, R_g, t_g, K, kps[obj_id], syms[obj_id])}
-                    if have_vsd:
-                        if not M.overlapping_sphere_projections(0.5 * diam, t_e, t_g):
-                            v = [1.0] * len(vsd_taus)
-                        else:
-                            h, w = depth_test.shape
-                            if depth_e is None:
-                                depth_e = render_depth(meshes[obj_id], R_e, t_e, K, w, h)
-                            if g not in gt_depth_cache:
-                                gt_depth_cache[g] = render_depth(meshes[obj_id], R_g, t_g, K, w, h)
-                            v = M.vsd_from_depths(depth_e, gt_depth_cache[g], depth_test, K, vsd_delta, vsd_taus,
-                                                  True, diam)
-                        for j in range(len(vsd_taus)):
-                            ev[j][g] = v[j]
-                for k in kinds:
-                    errs[k].append({"est_id": est_id, "score": float(est["score"]),
-                                    "errors": {g: M.normalise_error(k, x, diam, im_w) for g, x in e[k].items()}})
-                for j in range(len(vsd_taus)):
-                    vsd_errs[j].append({"est_id": est_id, "score": float(est["score"]), "errors": ev[j]})
-            for k in kinds:
-                groups[k].append({"obj_id": obj_id, "errs": errs[k], "gt_valid": gt_valid})
-            for j in range(len(vsd_taus)):
-                vsd_groups[j].append({"obj_id": obj_id, "errs": vsd_errs[j], "gt_valid": gt_valid})
-            # Pair each valid GT with an estimate (greedy by score, nearest in translation) for the statistics.
-            paired = {m["gt_id"]: m["est_id"] for m in M.match_poses(errs["te"], float("inf"), gt_valid)}
-            for g in gt_ids:
-                if not gt_valid[g]:
-                    continue
-                rec = {"scene_id": scene_id, "im_id": im_id, "obj_id": obj_id, "gt_id": g,
-                       "est_id": paired.get(g, -1)}
-                if g in paired:
-                    x = extra[(paired[g], g)]
-                    eid = paired[g]
-                    rec.update(re_deg=x["re"], te_mm=x["te"], tz_mm=x["tz"], keypoint_mae_px=x["kp"])
-                    for k in ("ad", "mssd", "mspd"):
-                        rec[f"{k}_norm"] = next(r["errors"][g] for r in errs[k] if r["est_id"] == eid)
-                pairs.append(rec)
-
-    def summary(sel) -> dict:
-        gsel = {k: [g for g in groups[k] if sel(g)] for k in kinds}
-        vsel = [[g for g in vg if sel(g)] for vg in vsd_groups]
-        n_targets = M.recall(gsel["mssd"], 1.0)[2]
-        out = {"n_targets": n_targets,
-               "AR_MSSD": M.average_recall(gsel["mssd"], M.MSSD_THRESHOLDS),
-               "AR_MSPD": M.average_recall(gsel["mspd"], M.MSPD_THRESHOLDS)}
-        if have_vsd:
-            out["AR_VSD"] = float(np.mean([M.average_recall(vg, M.VSD_THRESHOLDS) for vg in vsel]))
-            out["AR"] = float(np.mean([out["AR_VSD"], out["AR_MSSD"], out["AR_MSPD"]]))
-        else:
-            out["AR_VSD"] = out["AR"] = None
-        out["ADD(-S)"] = {str(th): M.recall(gsel["ad"], th)[0] for th in M.ADDS_THRESHOLDS}
-        out["ADD"] = {str(th): M.recall(gsel["add"], th)[0] for th in M.ADDS_THRESHOLDS}
-        out["ADI"] = {str(th): M.recall(gsel["adi"], th)[0] for th in M.ADDS_THRESHOLDS}
-        ps = [p for p in pairs if sel(p)]
-        out["n_missing"] = sum(p["est_id"] < 0 for p in ps)
-        for key in ("re_deg", "te_mm", "tz_mm", "keypoint_mae_px"):   # tz: depth error, the hard part
-            out[key] = _stats([p[key] for p in ps if key in p])
-        return out
+            _score_object(scores, image, obj_id, cand, models[obj_id], vsd_delta, vsd_taus)
 
     result = {"dataset": dataset_dir.name, "split": split, "targets": targets_source,
               "n_estimates": len(estimates), "image_width": width, "vsd_delta": vsd_delta,
               "visib_gt_min": visib_gt_min, "max_sym_disc_step": max_sym_disc_step}
-    result.update(summary(lambda g: True))
-    result["per_object"] = {str(o): summary(lambda g, o=o: g["obj_id"] == o) for o in obj_ids}
-    result["recall_curves"] = {
-        "mssd": {str(th): M.recall(groups["mssd"], th)[0] for th in M.MSSD_THRESHOLDS},
-        "mspd": {str(th): M.recall(groups["mspd"], th)[0] for th in M.MSPD_THRESHOLDS},
-    }
-    if have_vsd:
-        result["recall_curves"]["vsd"] = {
-            str(tau): {str(th): M.recall(vg, th)[0] for th in M.VSD_THRESHOLDS}
-            for tau, vg in zip(vsd_taus, vsd_groups)}
-    result["instances"] = pairs
+    result.update(_summary(scores, have_vsd, lambda g: True))
+    result["per_object"] = {str(o): _summary(scores, have_vsd, lambda g, o=o: g["obj_id"] == o) for o in obj_ids}
+    result["recall_curves"] = _recall_curves(scores, have_vsd, vsd_taus)
+    result["instances"] = scores.pairs
     return result
 
 
@@ -412,7 +439,8 @@ def load_detections(path) -> list[dict]:
 
 
 def run_predictor(predictor, dataset_dir, split, scenes, targets, detections=None, progress=True) -> list[dict]:
-    """Pose estimates for every target image: on the GT visible boxes, or on the given detections."""
+    """Pose estimates for every target image: on the GT visible boxes, or on the given detections.
+    `scenes`: bop.read_split."""
     from tqdm import tqdm
 
     by_image: dict = {}
@@ -421,13 +449,13 @@ def run_predictor(predictor, dataset_dir, split, scenes, targets, detections=Non
     dets: dict = {}
     for d in detections or []:
         dets.setdefault((d["scene_id"], d["im_id"]), []).append(d)
-    known = set(int(o) for o in predictor.obj_ids)
+    known = {int(o) for o in predictor.obj_ids}
     estimates = []
     for (scene_id, im_id), objs in tqdm(sorted(by_image.items()), desc="predict", unit="img",
                                         disable=not progress):
         sc = scenes[scene_id]
         if detections is None:
-            gts, infos = sc["gt"][im_id], sc["info"].get(im_id, [])
+            gts, infos = sc.gt[im_id], sc.gt_info.get(im_id, [])
             jobs = []
             for g, gt in enumerate(gts):
                 bb = infos[g].get("bbox_visib", [-1, -1, -1, -1]) if g < len(infos) else [-1, -1, -1, -1]
@@ -438,8 +466,8 @@ def run_predictor(predictor, dataset_dir, split, scenes, targets, detections=Non
                     if d["obj_id"] in objs and d["obj_id"] in known]
         if not jobs:
             continue
-        rgb = read_image(image_path(sc["dir"], "rgb", im_id))
-        K = cam_K(sc["camera"][im_id])
+        rgb = read_image(bop.image_path(sc.dir, "rgb", im_id))
+        K = sc.K(im_id)
         t0 = time.perf_counter()
         outs = predictor.predict(rgb, K, [tuple(j[1]) for j in jobs], [j[0] for j in jobs])
         elapsed = time.perf_counter() - t0
@@ -459,11 +487,11 @@ def write_overlays(dataset_dir, split, scenes, estimates, models_info, out_dir, 
     written = []
     for (scene_id, im_id), ests in sorted(by_image.items())[:max_images]:
         sc = scenes[scene_id]
-        rgb = read_image(image_path(sc["dir"], "rgb", im_id))
-        K = cam_K(sc["camera"][im_id])
+        rgb = read_image(bop.image_path(sc.dir, "rgb", im_id))
+        K = sc.K(im_id)
         boxes = []
         objs = {e["obj_id"] for e in ests}
-        for gt in sc["gt"][im_id]:
+        for gt in sc.gt[im_id]:
             if gt["obj_id"] in objs:
                 boxes.append((M.box_corners(models_info[gt["obj_id"]]), *gt_pose(gt), GREEN))
         for e in ests:
@@ -508,7 +536,8 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
     data, out, checkpoint = Path(data), Path(out), Path(checkpoint)
     if not checkpoint.is_file():
         raise InputError(checkpoint, "checkpoint not found")
-    scenes = load_scenes(data, split)
+    names = bop.object_names(data)        # read first: a bad objects.yaml fails before the predictions
+    scenes = bop.read_split(data, split)
     targets, _ = load_targets(data, split, scenes, targets_filename)
     dets = load_detections(detections) if detections else None
     predictor = Predictor.from_checkpoint(checkpoint, device=device)
@@ -518,9 +547,9 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
     result = evaluate_estimates(data, split, estimates, targets_filename, vsd=vsd, progress=progress)
     result["method"], result["checkpoint"] = method, str(checkpoint)
     result["boxes"] = str(detections) if detections else "GT visible boxes (scene_gt_info bbox_visib)"
-    models_info = _int_keys(read_json(data / "models" / "models_info.json"))
-    overlays = write_overlays(data, split, scenes, estimates, models_info, out / "overlays", n_overlays)
-    mj, md = write_reports(result, out, object_names(data))
+    overlays = write_overlays(data, split, scenes, estimates, bop.read_models_info(data), out / "overlays",
+                              n_overlays)
+    mj, md = write_reports(result, out, names)
     return result, {"metrics_json": mj, "metrics_md": md, "csv": csv, "overlays": overlays}
 
 

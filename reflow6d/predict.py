@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from matting_render import bop
 from matting_render.errors import InputError
 from matting_render.io import read_image, read_json, write_json, write_png
 
@@ -84,7 +85,7 @@ def predict_cmd(checkpoint, image, camera, bbox, detections, obj, models_info, o
     if rgb.dtype != np.uint8:
         rgb = np.clip(rgb.astype(np.float64) / (65535.0 if rgb.dtype == np.uint16 else 1.0) * 255, 0, 255)
         rgb = rgb.astype(np.uint8)
-    info = {int(k): v for k, v in read_json(models_info).items()} if models_info else {}
+    info = bop.read_int_keyed(models_info) if models_info else {}
     predictor = Predictor.from_checkpoint(checkpoint, device=device)
     jobs = _jobs(bbox, detections, obj, [int(o) for o in predictor.obj_ids])
     outs = predictor.predict(rgb, K, [tuple(j[1]) for j in jobs], [j[0] for j in jobs])

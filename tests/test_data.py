@@ -1,9 +1,10 @@
-"""Crops (flow vectors rescaled, positions right), compositing, targets of the BOP matte loader."""
+"""Crops (flow vectors rescaled, positions right) and targets of the BOP matte loader."""
 import numpy as np
 import pytest
 import torch
-
 from bop_fixture import write_fixture
+
+from matting_render import bop
 from matting_render.errors import InputError
 from reflow6d import data as D
 from reflow6d import geometry
@@ -61,19 +62,6 @@ def test_a_marked_pixel_and_its_flow_land_where_the_affine_map_says():
     assert np.allclose(out2[int(round(q2[1])), int(round(q2[0]))], f0 / 2)
 
 
-def test_composite_identity_and_shift():
-    rng = np.random.default_rng(0)
-    bg = rng.random((20, 30, 3)).astype(np.float32)
-    m = np.zeros((20, 30), bool)
-    m[5:15, 5:20] = True
-    assert np.allclose(D.composite(bg, m, np.ones((20, 30)), np.zeros((20, 30, 2))), bg)
-    flow = np.zeros((20, 30, 2))
-    flow[..., 0] = 2.0
-    C = D.composite(bg, m, np.full((20, 30), 0.5), flow)
-    assert np.allclose(C[m], 0.5 * np.roll(bg, -2, axis=1)[m], atol=1e-6)
-    assert np.allclose(C[~m], bg[~m])
-
-
 def test_dataset_targets_are_consistent(fixture_root):
     cfg = D.DataConfig(input_res=64, augment=False)
     ds = D.BOPMatteDataset(fixture_root, [1, 2], cfg)
@@ -108,11 +96,11 @@ def test_augmented_sample_changes_background_but_not_targets(fixture_root):
 
 
 def test_object_names_and_bad_input(fixture_root, tmp_path):
-    assert D.resolve_obj_ids(fixture_root, ["wedge_1"]) == [2]
-    assert D.resolve_obj_ids(fixture_root, ["1", "obj_000002"]) == [1, 2]
-    assert D.resolve_obj_ids(fixture_root, []) == [1, 2]
+    assert bop.resolve_obj_ids(fixture_root, ["wedge_1"]) == [2]
+    assert bop.resolve_obj_ids(fixture_root, ["1", "obj_000002"]) == [1, 2]
+    assert bop.resolve_obj_ids(fixture_root, []) == [1, 2]
     with pytest.raises(InputError):
-        D.resolve_obj_ids(fixture_root, ["teapot"])
+        bop.resolve_obj_ids(fixture_root, ["teapot"])
     with pytest.raises(InputError, match="split folder not found"):
         D.load_instances(fixture_root, "test", [1], 0.1)
     with pytest.raises(InputError, match="no instances"):

@@ -194,6 +194,7 @@ def test_truncated_object_counts_its_whole_silhouette(cu):
     """px_count_all and bbox_obj include the part beyond the frame (BOP's enlarged render): a 40x40 px square
     plate facing the camera, centred at column cu of a 64x48 image, edges between pixel centres."""
     import trimesh
+
     from matting_render.dataset import amodal_extent
     from matting_render.depth_render import render_depth
 
@@ -211,7 +212,7 @@ def test_scene_json_rebuild_waits_for_a_shard_holding_the_lock(tmp_path):
     """Two shards finishing together: the rebuild that waits for the lock sees the record the other shard wrote
     meanwhile, so the scene JSONs that land last are complete."""
     from matting_render.config import load_config
-    from matting_render.dataset import part_path, scene_json_lock, Task, write_scene_jsons
+    from matting_render.dataset import Task, part_path, scene_json_lock, write_scene_jsons
     from matting_render.io import write_json
 
     cfg = load_config(REPO / "configs" / "demo.yaml")
@@ -264,14 +265,14 @@ def test_validate_matte_explains_refraction(dataset, tmp_path):
     from matting_render.io import write_png
 
     write_png(tmp_path / "white.png", np.full((96, 128, 3), 255, np.uint8))
-    rows = validate(dataset[1], tmp_path / "white.png", max_instances=2, rho_samples=512, progress=False)
+    rows = validate(dataset[1], tmp_path / "white.png", max_instances=2, rho_samples=512)
     assert len(rows) == 2
     assert np.mean([r["psnr_box"] for r in rows]) >= 38.0, rows
 
     yy, xx = np.mgrid[0:96, 0:128] / 96.0
     img = np.stack([0.5 + 0.4 * np.sin(6 * xx + 1), 0.5 + 0.4 * np.sin(5 * yy), 0.5 + 0.3 * np.cos(4 * (xx + yy))], -1)
     write_png(tmp_path / "bg.png", (img * 255 + 0.5).astype(np.uint8))
-    rows = validate(dataset[1], tmp_path / "bg.png", max_instances=2, rho_samples=512, progress=False)
+    rows = validate(dataset[1], tmp_path / "bg.png", max_instances=2, rho_samples=512)
     assert np.mean([r["psnr_box"] for r in rows]) >= 24.0, rows
     assert min(r["ssim_box"] for r in rows) > 0.8, rows
 

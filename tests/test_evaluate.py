@@ -10,12 +10,18 @@ import trimesh
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
+from matting_render.depth_render import render_depth
 from matting_render.errors import InputError
+from matting_render.geometry import rotation_about
 from matting_render.io import write_json, write_png
 from reflow6d import metrics as M
 from reflow6d.bop_results import read_results, results_filename, write_results
-from matting_render.depth_render import render_depth
-from reflow6d.evaluate import evaluate_cmd, evaluate_estimates, load_detections, markdown_table
+from reflow6d.evaluate import (
+    evaluate_cmd,
+    evaluate_estimates,
+    load_detections,
+    markdown_table,
+)
 
 W, H = 160, 120
 K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
@@ -131,7 +137,7 @@ def test_translation_offset_known_recalls(bop):
 def test_spin_about_symmetry_axis_is_free_for_mssd_not_for_add(bop):
     root, _ = bop
     ests = gt_estimates()
-    ests[1]["R"] = ests[1]["R"] @ M.rotation_matrix(45 * 2 * np.pi / 315, [0, 0, 1])   # cylinder, sampled angle
+    ests[1]["R"] = ests[1]["R"] @ rotation_about([0, 0, 1], 45 * 2 * np.pi / 315)   # cylinder, sampled angle
     r = evaluate_estimates(root, "test", ests, vsd=False, progress=False)
     o2 = r["per_object"]["2"]
     assert o2["AR_MSSD"] == 1.0 and o2["AR_MSPD"] == 1.0 and o2["ADD(-S)"]["0.02"] == 1.0   # ADI for symmetric
@@ -210,20 +216,23 @@ class OraclePredictor:
 
     Each test image is filled with grey 100 + im_id, so the oracle knows the image; in it, the instance of the
     object whose projected centre is nearest the box centre."""
-    obj_ids = [1, 2]
+    obj_ids = (1, 2)
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu"):
         return cls()
 
+    @staticmethod
+    def _box_dist(K_, inst, box, obj_id):
+        x, y, w, h = box
+        u, v = (K_ @ np.asarray(inst[2]))[:2] / inst[2][2]
+        return math.hypot(u - x - w / 2, v - y - h / 2) if inst[0] == obj_id else np.inf
+
     def predict(self, rgb, K_, boxes, obj_ids):
         insts = SCENE[int(rgb[0, 0, 0]) - 100]
         out = []
-        for (x, y, w, h), o in zip(boxes, obj_ids):
-            def dist(inst):
-                u, v = (K_ @ np.asarray(inst[2]))[:2] / inst[2][2]
-                return math.hypot(u - x - w / 2, v - y - h / 2) if inst[0] == o else np.inf
-            _, R, t = min(insts, key=dist)
+        for box, o in zip(boxes, obj_ids):
+            _, R, t = min(insts, key=lambda inst, box=box, o=o: self._box_dist(K_, inst, box, o))
             out.append({"R": R, "t": np.asarray(t), "score": 0.7, "time": 0.01, "maps": {}})
         return out
 
@@ -285,7 +294,7 @@ def test_evaluate_command_on_detections(bop, tmp_path, oracle):
 def test_predict_command(bop, tmp_path, oracle):
     from reflow6d.predict import predict_cmd
 
-    root, infos = bop
+    root, _ = bop
     sd = root / "test" / "000000"
     box = json.loads((sd / "scene_gt_info.json").read_text())["1"][0]["bbox_visib"]
     cam = tmp_path / "K.json"
