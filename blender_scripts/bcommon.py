@@ -1,4 +1,5 @@
-"""Shared Blender helpers (the only place besides the scripts beside it that imports bpy).
+"""Shared Blender helpers (the only place besides the scripts beside it that imports bpy), the calibration
+`Screen` included (render_scene shows its backgrounds on it).
 
 Conventions: the scene is built in metres (dataset mm / 1000); the camera sits at the world origin with identity
 rotation, so an OpenCV camera point (x, y, z) is the Blender world point (x, -y, -z). Poses given as OpenCV
@@ -14,7 +15,11 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from matting_render.errors import InputError  # the scripts put the repository on sys.path
+# The scripts put the repository on sys.path.
+from matting_render.errors import InputError
+from matting_render.geometry import project, transform
+from matting_render.graycode import CodeSpace, pattern_1d
+from matting_render.io import read_image, read_mesh, to_unit_float
 
 CV_TO_BLENDER = np.diag([1.0, -1.0, -1.0])
 MM = 0.001
@@ -27,19 +32,25 @@ def enable_nodes(block) -> None:
 
 
 def run_main(main):
-    """Script entry: `python SCRIPT.py job.json`; bad input -> `error: PATH: problem`, exit 2."""
-    job_path = Path(sys.argv[-1])
-    job = json.loads(job_path.read_text())
+    """Script entry: `python SCRIPT.py job.json`; main gets the job less its result_path. Bad input ->
+    {"error": {"path", "problem"}} in the result file (and `error: PATH: problem` for runs by hand), exit 2."""
+    job = json.loads(Path(sys.argv[-1]).read_text())
+    result_path = job.pop("result_path", None)
     try:
         result = main(job)
     except InputError as e:
+        _write_result(result_path, {"error": {"path": e.path, "problem": e.problem}})
         print(f"error: {e.path}: {e.problem}", file=sys.stderr, flush=True)
         sys.exit(2)
     except Exception:
         traceback.print_exc()
         sys.exit(1)
-    if job.get("result_path"):
-        Path(job["result_path"]).write_text(json.dumps(result or {}))
+    _write_result(result_path, result or {})
+
+
+def _write_result(path, result: dict) -> None:
+    if path:
+        Path(path).write_text(json.dumps(result))
 
 
 def reset_scene():
@@ -142,11 +153,6 @@ def pose_matrix(R, t_mm):
     return Matrix(M.tolist())
 
 
-def load_trimesh(path):
-    from matting_render.io import read_mesh
-    return read_mesh(path)
-
-
 def mesh_object(scene, name: str, vertices_mm, faces, normals=None, collection=None):
     """Build a Blender mesh object from arrays (mm), smooth-shaded with the given vertex normals."""
     v = np.asarray(vertices_mm, np.float64) * MM
@@ -171,28 +177,9 @@ def mesh_object(scene, name: str, vertices_mm, faces, normals=None, collection=N
 
 def import_mesh(scene, path, name: str = "object", collection=None):
     """PLY/OBJ in mm -> object; shading normals are the file's vertex normals (else trimesh's), see FORMATS.md."""
-    mesh = load_trimesh(path)
+    mesh = read_mesh(path)
     normals = np.asarray(mesh.vertex_normals, np.float64)
     return mesh_object(scene, name, mesh.vertices, mesh.faces, normals, collection), mesh
-
-
-def emission_material(name: str, image=None, strength: float = 1.0):
-    """Emission shader showing `image` with Closest lookup, Non-Color (codes stay exact 0/1)."""
-    mat = bpy.data.materials.new(name)
-    enable_nodes(mat)
-    nt = mat.node_tree
-    nt.nodes.clear()
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    em = nt.nodes.new("ShaderNodeEmission")
-    em.inputs["Strength"].default_value = strength
-    nt.links.new(em.outputs["Emission"], out.inputs["Surface"])
-    tex = nt.nodes.new("ShaderNodeTexImage")
-    tex.interpolation = "Closest"
-    tex.extension = "EXTEND"
-    nt.links.new(tex.outputs["Color"], em.inputs["Color"])
-    if image is not None:
-        tex.image = image
-    return mat, tex
 
 
 def object_attribute(nt, name: str):
@@ -270,6 +257,113 @@ def image_from_array(name: str, rgb: np.ndarray, float_buffer: bool = False):
     return img
 
 
+class Screen:
+    """An emission plane at camera depth Z, textured as the code space; colour = xtex + ytex."""
+
+    def __init__(self, scene):
+        me = bpy.data.meshes.new("screen")
+        me.from_pydata([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], [], [(0, 1, 2, 3)])
+        uv = me.uv_layers.new(name="UVMap")
+        for loop, (a, b) in zip(me.loops, [(0, 0), (1, 0), (1, 1), (0, 1)], strict=True):
+            uv.data[loop.index].uv = (a, b)
+        self.obj = bpy.data.objects.new("screen", me)
+        scene.collection.objects.link(self.obj)
+        mat = bpy.data.materials.new("screen")
+        enable_nodes(mat)
+        nt = mat.node_tree
+        nt.nodes.clear()
+        out = nt.nodes.new("ShaderNodeOutputMaterial")
+        em = nt.nodes.new("ShaderNodeEmission")
+        em.inputs["Strength"].default_value = 1.0
+        add = nt.nodes.new("ShaderNodeVectorMath")
+        add.operation = "ADD"
+        self.tex = {}
+        for i, axis in enumerate("xy"):
+            t = nt.nodes.new("ShaderNodeTexImage")
+            t.interpolation = "Closest"
+            t.extension = "EXTEND"
+            nt.links.new(t.outputs["Color"], add.inputs[i])
+            self.tex[axis] = t
+        # Photo mode: one image mapped so that its pixel (u, v) is seen at (u, v) without the object.
+        self.mapping = nt.nodes.new("ShaderNodeMapping")
+        coord = nt.nodes.new("ShaderNodeTexCoord")
+        nt.links.new(coord.outputs["UV"], self.mapping.inputs["Vector"])
+        self.photo = nt.nodes.new("ShaderNodeTexImage")
+        self.photo.interpolation = "Linear"
+        self.photo.extension = "EXTEND"
+        nt.links.new(self.mapping.outputs["Vector"], self.photo.inputs["Vector"])
+        self.mix_out = em.inputs["Color"]
+        self.nt, self.add = nt, add
+        nt.links.new(add.outputs["Vector"], em.inputs["Color"])
+        nt.links.new(em.outputs["Emission"], out.inputs["Surface"])
+        self.obj.data.materials.append(mat)
+        self.images: dict = {}
+
+    def place(self, K, cs: CodeSpace, depth_mm: float):
+        """Put the plane at camera depth `depth_mm`, spanning the code space's extent in image pixels."""
+        K = np.asarray(K, np.float64).reshape(3, 3)
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        z = depth_mm * MM
+        (u0, u1), (v0, v1) = cs.extent("x"), cs.extent("y")
+        X0, X1 = (u0 - cx) * z / fx, (u1 - cx) * z / fx
+        Y0, Y1 = (v0 - cy) * z / fy, (v1 - cy) * z / fy      # OpenCV y (down): v0 is the top edge
+        me = self.obj.data
+        # Blender world = (X, -Y, -Z); UV (0, 0) at the bottom-left, i.e. OpenCV (X0, Y1).
+        corners = [(X0, -Y1, -z), (X1, -Y1, -z), (X1, -Y0, -z), (X0, -Y0, -z)]
+        me.vertices.foreach_set("co", np.asarray(corners, np.float32).ravel())
+        me.update()
+        self.cs = cs
+
+    def _image(self, key, make):
+        """Cached Blender image; `make()` builds its array only the first time a key is seen."""
+        img = self.images.get(key)
+        if img is None:
+            img = image_from_array(f"pat_{len(self.images)}", make())
+            self.images[key] = img
+        return img
+
+    def show_frame(self, frame, packed: bool):
+        """frame: list of (axis, bit, inverse) patterns, one per channel (packed) or one in all channels."""
+        self._link(self.add.outputs["Vector"])
+        cs = self.cs
+
+        def texels(axis):  # one texel row (x) or column (y); channels of the other axis stay 0
+            n = cs.cols if axis == "x" else cs.rows
+            arr = np.zeros((n, 3), np.float32)
+            for ch, pat in enumerate(frame):
+                if pat[0] == axis:
+                    arr[:, [ch] if packed else [0, 1, 2]] = pattern_1d(cs, tuple(pat))[:, None]
+            return arr[None] if axis == "x" else arr[:, None]
+
+        key = tuple(map(tuple, frame)) + (packed, cs)
+        for axis in "xy":
+            self.tex[axis].image = self._image((axis,) + key, lambda a=axis: texels(a))
+
+    def show_level(self, value: float):
+        cs = self.cs
+        self._link(self.add.outputs["Vector"])
+        self.tex["x"].image = self._image(("lvl", value, cs.cols), lambda: np.full((1, cs.cols, 3), value, np.float32))
+        self.tex["y"].image = self._image(("lvl", 0.0, cs.rows, "y"), lambda: np.zeros((cs.rows, 1, 3), np.float32))
+
+    def show_photo(self, path: str, width: int, height: int):
+        """Map image pixel centres (i + 0.5) / W so that the camera sees pixel (u, v) at (u, v)."""
+        rgb = to_unit_float(read_image(path))
+        if rgb.ndim == 2:
+            rgb = np.repeat(rgb[..., None], 3, -1)
+        if rgb.shape[:2] != (height, width):
+            raise InputError(path, f"image is {rgb.shape[1]}x{rgb.shape[0]}, the view is {width}x{height}")
+        self.photo.image = self._image(("photo", path), lambda: rgb.astype(np.float32))
+        (u0, u1), (v0, v1) = self.cs.extent("x"), self.cs.extent("y")
+        # UV (s, t) -> image uv: u = u0 + s (u1 - u0); img_s = (u + 0.5) / W; t runs bottom-up.
+        m = self.mapping.inputs
+        m["Scale"].default_value = ((u1 - u0) / width, (v1 - v0) / height, 1)
+        m["Location"].default_value = ((u0 + 0.5) / width, 1 - (v1 + 0.5) / height, 0)
+        self._link(self.photo.outputs["Color"])
+
+    def _link(self, socket):
+        self.nt.links.new(socket, self.mix_out)
+
+
 def set_border(scene, roi, width: int, height: int):
     """Render only roi = (x0, y0, x1, y1) (pixel columns x0..x1-1, rows y0..y1-1, top-left origin), cropped."""
     if roi is None:
@@ -345,7 +439,6 @@ def split_passes(chans: dict) -> dict:
 
 
 def project_vertices(K, R, t_mm, vertices_mm):
-    """OpenCV projection of model vertices: (N, 2) pixels and (N,) depths."""
-    X = np.asarray(vertices_mm) @ np.asarray(R).reshape(3, 3).T + np.asarray(t_mm).reshape(3)
-    uvw = X @ np.asarray(K, np.float64).reshape(3, 3).T
-    return uvw[:, :2] / uvw[:, 2:3], X[:, 2]
+    """OpenCV projection of model vertices: (N, 2) pixels and (N,) camera depths (mm)."""
+    X = transform(vertices_mm, R, t_mm)
+    return project(K, X), X[:, 2]

@@ -1,6 +1,7 @@
 """Per-image dataset renders inside Blender (run by matting_render.dataset as a subprocess).
 
-Job: {"images": [image, ...], "threads": N}; per image it writes `out_dir/raw.npz` with
+Job: {"images": [SceneImage as dict, ...], "threads": N}, each image rebuilt into a
+`matting_render.render.SceneImage`; per image it writes `out_dir/raw.npz` with
   rgb       HxWx3 float32, linear: the glass objects (Glass BSDF) and distractors in front of the background
             screen, random point lights and world colour, `rgb_samples` samples, optional denoising;
   index     HxW int16: object pass index of the first surface hit (0 screen / nothing, k+1 instance k,
@@ -8,7 +9,7 @@ Job: {"images": [image, ...], "threads": N}; per image it writes `out_dir/raw.np
   position  HxWx3 float32: OpenCV camera coordinates (mm) of that first hit (Position pass);
   and, when the image has more than one body, amodal_index_k / amodal_position_k per instance k (rendered with
   every other body hidden). With a single body the full-scene passes are the amodal ones.
-The background screen is the Gray-code calibration screen (render_calibration.Screen) in photo mode, so pixel
+The background screen is the Gray-code calibration screen (bcommon.Screen) in photo mode, so pixel
 (u, v) of the background image is what the camera sees at (u, v) without the objects, exactly as in the matte.
 """
 from __future__ import annotations
@@ -20,20 +21,22 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import bcommon as bc  # noqa: E402
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
-import bcommon as bc  # noqa: E402
-from render_calibration import Screen  # noqa: E402
 from matting_render.graycode import CodeSpace  # noqa: E402
+from matting_render.io import read_mesh  # noqa: E402
+from matting_render.render import SceneImage, from_dict  # noqa: E402
+from matting_render.scene import Distractor  # noqa: E402
 
 DISTRACTOR_INDEX = 1000
 
 
-def distractor_mesh(d):
+def distractor_mesh(d: Distractor):
     import trimesh
-    sx, sy, sz = d["size"]
-    if d["kind"] == "box":
+    sx, sy, sz = d.size
+    if d.kind == "box":
         return trimesh.creation.box(extents=[sx, sy, sz])
     m = trimesh.creation.cylinder(radius=sx / 2, height=sz, sections=48)
     return m
@@ -58,11 +61,11 @@ def add_lights(scene, lights):
     objs = []
     for i, L in enumerate(lights):
         data = bpy.data.lights.new(f"light_{i}", type="POINT")
-        data.energy = float(L["power_w"])
-        data.color = tuple(L["color"])
+        data.energy = L.power_w
+        data.color = tuple(L.color)
         data.shadow_soft_size = 0.05   # 5 cm spheres: visible in the glass as highlights
         o = bpy.data.objects.new(f"light_{i}", data)
-        x, y, z = np.asarray(L["position"], np.float64) * bc.MM
+        x, y, z = np.asarray(L.position, np.float64) * bc.MM
         o.location = (x, -y, -z)
         scene.collection.objects.link(o)
         objs.append(o)
@@ -106,56 +109,54 @@ def background_values(path):
     return to_unit_float(read_image(path))[..., :3].copy()
 
 
-def render_image(scene, img, cache, threads):
-    W, H = int(img["width"]), int(img["height"])
-    out = Path(img["out_dir"])
-    out.mkdir(parents=True, exist_ok=True)
-    cam = bc.setup_camera(scene, img["K"], W, H)
-    screen = cache.get("screen") or Screen(scene)
+def show_background(scene, img: SceneImage, cache):
+    """The background image on the (cached) screen, the world colour and the image's lights; returns the lights."""
+    screen = cache.get("screen") or bc.Screen(scene)
     cache["screen"] = screen
     screen.obj.pass_index = 0
-    cs = CodeSpace(W, H, 1, int(img.get("margin", 0)))
-    screen.place(img["K"], cs, float(img["screen_depth"]))
-    screen.show_photo(img["background"], W, H)
-    set_world(scene, img["world_color"], img["world_strength"])
-    lights = add_lights(scene, img["lights"])
+    cs = CodeSpace(img.width, img.height, 1, img.margin)
+    screen.place(img.K, cs, img.screen_depth)
+    screen.show_photo(img.background, img.width, img.height)
+    set_world(scene, img.world_color, img.world_strength)
+    return add_lights(scene, img.lights)
 
-    bodies, boxes = [], []  # Blender objects (instances first, then distractors), their projected boxes
-    for k, inst in enumerate(img["objects"]):
-        key = inst["mesh_path"]
-        if key not in cache["meshes"]:
-            cache["meshes"][key] = bc.load_trimesh(key)
-        tm = cache["meshes"][key]
+
+def add_bodies(scene, img: SceneImage, cache):
+    """Glass instances (pass index k+1), then distractors; (objects, their projected boxes)."""
+    bodies, boxes = [], []
+    for k, inst in enumerate(img.objects):
+        if inst.mesh_path not in cache["meshes"]:
+            cache["meshes"][inst.mesh_path] = read_mesh(inst.mesh_path)
+        tm = cache["meshes"][inst.mesh_path]
         obj = bc.mesh_object(scene, f"inst_{k}", tm.vertices, tm.faces, np.asarray(tm.vertex_normals))
-        bc.set_material(obj, bc.glass_material(f"glass_{k}", float(inst["ior"])))
-        obj.matrix_world = bc.pose_matrix(inst["R"], inst["t"])
+        bc.set_material(obj, bc.glass_material(f"glass_{k}", inst.ior))
+        obj.matrix_world = bc.pose_matrix(inst.R, inst.t)
         obj.pass_index = k + 1
         bodies.append(obj)
-        boxes.append(project_box(img["K"], inst["R"], inst["t"], tm.vertices))
-    for j, d in enumerate(img.get("distractors", [])):
+        boxes.append(project_box(img.K, inst.R, inst.t, tm.vertices))
+    for j, d in enumerate(img.distractors):
         tm = distractor_mesh(d)
         obj = bc.mesh_object(scene, f"distractor_{j}", tm.vertices, tm.faces)
         obj.data.shade_flat()
-        bc.set_material(obj, diffuse_material(f"diffuse_{j}", d["color"]))
-        obj.matrix_world = bc.pose_matrix(d["R"], d["t"])
+        bc.set_material(obj, diffuse_material(f"diffuse_{j}", d.color))
+        obj.matrix_world = bc.pose_matrix(d.R, d.t)
         obj.pass_index = DISTRACTOR_INDEX + j
         bodies.append(obj)
-        boxes.append(project_box(img["K"], d["R"], d["t"], tm.vertices))
+        boxes.append(project_box(img.K, d.R, d.t, tm.vertices))
+    return bodies, boxes
 
-    # Only the box around the bodies is rendered; elsewhere the camera sees the emissive screen alone, i.e. the
-    # background image itself (index 0, no position).
-    roi = union_roi([b for b in boxes], W, H)
-    full = lambda a, fill: paste(a, roi, W, H, fill)  # noqa: E731
 
-    # 1) data passes: one exact ray per pixel centre; no bounces needed for first-hit passes.
+def render_data(scene, img: SceneImage, bodies, boxes, roi, out: Path, threads) -> dict:
+    """index / position of the whole scene and, with several bodies, of each instance alone (amodal)."""
+    W, H = img.width, img.height
+    # One exact ray per pixel centre; first-hit passes need no bounces.
     bc.setup_cycles(scene, samples=1, threads=threads, exact_pixels=True, max_bounces=0)
     bc.enable_passes(scene, object_index=True, position=True)
-    arrays = {}
     bc.set_border(scene, roi, W, H)
     idx, pos = data_passes(scene, bc.render_exr(scene, out / "data.exr"))
-    arrays["index"], arrays["position"] = full(idx, 0), full(pos, 0.0)
+    arrays = {"index": paste(idx, roi, W, H, 0), "position": paste(pos, roi, W, H, 0.0)}
     if len(bodies) > 1:
-        for k, obj in enumerate(bodies[:len(img["objects"])]):
+        for k, obj in enumerate(bodies[:len(img.objects)]):
             for o in bodies:
                 o.hide_render = o is not obj
             r = union_roi([boxes[k]], W, H)
@@ -165,23 +166,25 @@ def render_image(scene, img, cache, threads):
             arrays[f"amodal_position_{k}"] = paste(pos, r, W, H, 0.0)
         for o in bodies:
             o.hide_render = False
-    # 2) the RGB image: many samples, a smooth pixel filter, denoised; pasted into the background image.
-    bc.setup_cycles(scene, samples=int(img["rgb_samples"]), threads=threads, exact_pixels=False,
-                    denoise=bool(img["denoise"]), max_bounces=int(img.get("max_bounces", 16)),
-                    seed=int(img.get("seed", 0)), russian_roulette=True)
+    return arrays
+
+
+def render_rgb(scene, img: SceneImage, roi, out: Path, threads) -> np.ndarray:
+    """Many samples, a smooth pixel filter, denoised; the ROI pasted into the background image."""
+    bc.setup_cycles(scene, samples=img.rgb_samples, threads=threads, exact_pixels=False, denoise=img.denoise,
+                    max_bounces=img.max_bounces, seed=img.seed, russian_roulette=True)
     bc.enable_passes(scene)
-    bc.set_border(scene, roi, W, H)
+    bc.set_border(scene, roi, img.width, img.height)
     passes = bc.render_exr(scene, out / "rgb.exr")
-    rgb = background_values(img["background"])
+    rgb = background_values(img.background)
     x0, y0, x1, y1 = roi
     rgb[y0:y1, x0:x1] = passes["Combined"][..., :3]
-    arrays["rgb"] = np.ascontiguousarray(rgb, dtype=np.float32)
-    np.savez(out / "raw.npz", **arrays)
-    for name in ["data.exr", "rgb.exr"] + [f"amodal_{k}.exr" for k in range(len(img["objects"]))]:
-        (out / name).unlink(missing_ok=True)
+    return np.ascontiguousarray(rgb, dtype=np.float32)
 
-    # clean up for the next image (meshes stay cached as arrays)
-    for o in bodies + lights:
+
+def remove_objects(objects) -> None:
+    """Delete objects with their mesh (and its materials) or light data; cached meshes stay as arrays."""
+    for o in objects:
         data = o.data
         bpy.data.objects.remove(o, do_unlink=True)
         if isinstance(data, bpy.types.Mesh):
@@ -191,18 +194,36 @@ def render_image(scene, img, cache, threads):
             bpy.data.meshes.remove(data)
         else:
             bpy.data.lights.remove(data)
+
+
+def render_image(scene, img: SceneImage, cache, threads):
+    out = Path(img.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cam = bc.setup_camera(scene, img.K, img.width, img.height)
+    lights = show_background(scene, img, cache)
+    bodies, boxes = add_bodies(scene, img, cache)
+    # Only the box around the bodies is rendered; elsewhere the camera sees the emissive screen alone, i.e. the
+    # background image itself (index 0, no position).
+    roi = union_roi(boxes, img.width, img.height)
+    arrays = render_data(scene, img, bodies, boxes, roi, out, threads)
+    arrays["rgb"] = render_rgb(scene, img, roi, out, threads)
+    np.savez(out / "raw.npz", **arrays)
+    for name in ["data.exr", "rgb.exr"] + [f"amodal_{k}.exr" for k in range(len(img.objects))]:
+        (out / name).unlink(missing_ok=True)
+    remove_objects(bodies + lights)
     bpy.data.objects.remove(cam, do_unlink=True)
 
 
 def main(job):
-    threads = int(job.get("threads") or 0)
+    images = [from_dict(SceneImage, d, f"images[{i}]") for i, d in enumerate(job["images"])]  # all checked first
+    threads = int(job["threads"])
     scene = bc.reset_scene()
     cache = {"meshes": {}}
     results = []
-    for img in job["images"]:
+    for img in images:
         t0 = time.perf_counter()
         render_image(scene, img, cache, threads)
-        results.append({"out_dir": img["out_dir"], "seconds": time.perf_counter() - t0})
+        results.append({"out_dir": img.out_dir, "seconds": time.perf_counter() - t0})
     return {"images": results, "blender": bpy.app.version_string}
 
 

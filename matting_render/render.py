@@ -1,23 +1,29 @@
-"""Calibration renders: one object alone in front of a Gray-code screen, rendered by headless Blender.
+"""Blender jobs: calibration views (`MatteView`) and dataset scene images (`SceneImage`), run by headless Blender.
 
 `render_calibration` writes, per view, a frame folder (see docs/FORMATS.md) that `decode.decode_folder` turns
-into flow / valid / rho / mask. Blender runs as a subprocess (`blender_scripts/render_calibration.py`), one process
-for a whole list of views, so its start-up and scene build are paid once.
+into flow / valid / rho / mask. Blender runs as a subprocess (`blender_scripts/SCRIPT.py`), one process for a
+whole list of views or images, so its start-up and scene build are paid once.
+
+Job JSON: {"views" or "images": [dataclasses.asdict(job), ...], "threads": N, "result_path": PATH}. The scripts
+rebuild each entry with `from_dict` into the same dataclass, so every default lives here. Bad input inside Blender
+comes back in the result file as {"error": {"path": ..., "problem": ...}} and is raised here as `InputError`.
+This module imports neither bpy nor torch: the Blender scripts import it.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import subprocess
 import sys
 import tempfile
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from .errors import InputError
+from .scene import Distractor, Light  # the sampler's records travel to Blender as they are
 
 REPO = Path(__file__).resolve().parent.parent
 BLENDER_SCRIPTS = REPO / "blender_scripts"
@@ -48,34 +54,112 @@ class MatteView:
     inverse: bool = True           # render each pattern's inverse (the published recipe does not)
     roughness: float = 0.0         # glass roughness (the published recipe uses 0.05)
     max_bounces: int = 32
-    extra: dict = field(default_factory=dict)
+    screen_images: list = field(default_factory=list)  # images shown on the screen, one extra frame each
 
 
-def run_blender_script(script: str, job: dict, threads: int = 0, quiet: bool = True) -> dict:
-    """Run `blender_scripts/<script>` on a JSON job in a fresh Python with bpy; return its JSON result."""
-    with tempfile.TemporaryDirectory(prefix="mr_job_") as tmp:
-        job_path = Path(tmp) / "job.json"
-        result_path = Path(tmp) / "result.json"
-        job = dict(job, threads=threads, result_path=str(result_path))
-        job_path.write_text(json.dumps(job))
+@dataclass
+class SceneObject:
+    """A glass instance of a scene image: mesh (mm) posed model-to-camera (OpenCV, mm)."""
+
+    mesh_path: str
+    R: list
+    t: list
+    ior: float
+
+
+@dataclass
+class SceneImage:
+    """One dataset image of `blender_scripts/render_scene.py`: glass objects and distractors in front of the
+    background image shown on the calibration screen; writes `out_dir/raw.npz`."""
+
+    out_dir: str
+    K: list
+    width: int
+    height: int
+    screen_depth: float   # mm, camera z of the background screen
+    background: str       # 8-bit image, width x height
+    world_color: list
+    world_strength: float
+    rgb_samples: int
+    denoise: bool
+    objects: list[SceneObject]
+    lights: list[Light] = field(default_factory=list)
+    distractors: list[Distractor] = field(default_factory=list)
+    margin: int = 0       # code-space margin (px) the screen extends beyond the image
+    seed: int = 0         # Cycles seed of the RGB render
+    max_bounces: int = 16
+
+
+def from_dict(cls, data, where: str | None = None):
+    """Rebuild dataclass `cls` from `dataclasses.asdict` output read back from JSON: nested dataclasses (and lists
+    of them) are rebuilt, int / float / bool fields take their type, unknown or missing keys are an InputError."""
+    where = where or cls.__name__
+    if not isinstance(data, dict):
+        raise InputError(where, f"expected a {cls.__name__} object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise InputError(where, f"unknown {cls.__name__} keys: {', '.join(unknown)}")
+    missing = [n for n, f in fields.items() if n not in data
+               and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise InputError(where, f"missing {cls.__name__} keys: {', '.join(missing)}")
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _field_value(hints[k], v, f"{where}.{k}") for k, v in data.items()})
+
+
+def _field_value(tp, value, where: str):
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value, where)
+    if typing.get_origin(tp) is list and dataclasses.is_dataclass(typing.get_args(tp)[0]):
+        if not isinstance(value, list):
+            raise InputError(where, f"expected a list, got {type(value).__name__}")
+        return [from_dict(typing.get_args(tp)[0], x, f"{where}[{i}]") for i, x in enumerate(value)]
+    if tp in (int, float, bool):
+        try:
+            return tp(value)
+        except (TypeError, ValueError):
+            raise InputError(where, f"expected {tp.__name__}, got {value!r}") from None
+    return value
+
+
+@contextlib.contextmanager
+def _job_folder(work_dir):
+    if work_dir is None:
+        with tempfile.TemporaryDirectory(prefix="mr_job_") as tmp:
+            yield Path(tmp)
+    else:
+        Path(work_dir).mkdir(parents=True, exist_ok=True)
+        yield Path(work_dir)
+
+
+def run_blender_script(script: str, job: dict, threads: int = 0, quiet: bool = True, work_dir=None) -> dict:
+    """Run `blender_scripts/<script>` on a JSON job in a fresh Python with bpy; return its JSON result.
+    The job and result files go to `work_dir` (kept there, the caller owns it), else to a temporary folder."""
+    with _job_folder(work_dir) as folder:
+        stem = Path(script).stem
+        job_path, result_path = folder / f"{stem}_job.json", folder / f"{stem}_result.json"
+        result_path.unlink(missing_ok=True)  # a stale result must not pass for this run's
+        job_path.write_text(json.dumps(dict(job, threads=threads, result_path=str(result_path))))
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         proc = subprocess.run(
             [sys.executable, str(BLENDER_SCRIPTS / script), str(job_path)],
             env=env, capture_output=quiet, text=True,
         )
+        result = json.loads(result_path.read_text()) if result_path.is_file() else {}
+        if "error" in result:
+            raise InputError(result["error"]["path"], result["error"]["problem"])
         if proc.returncode != 0:
             tail = (proc.stderr or "")[-3000:] + (proc.stdout or "")[-2000:]
-            if proc.returncode == 2 and "error:" in tail:
-                msg = [l for l in tail.splitlines() if l.startswith("error:")][-1]
-                raise InputError(msg.split(":", 2)[1].strip(), msg.split(":", 2)[2].strip())
             raise RuntimeError(f"Blender script {script} failed (exit {proc.returncode}):\n{tail}")
-        return json.loads(result_path.read_text()) if result_path.exists() else {}
+        return result
 
 
-def render_calibration(views: list[MatteView], threads: int = 0, quiet: bool = True) -> list[dict]:
+def render_calibration(views: list[MatteView], threads: int = 0, quiet: bool = True, work_dir=None) -> list[dict]:
     """Render the Gray-code frames of every view (one Blender process). Returns per-view timing info."""
     for v in views:
         if not Path(v.mesh_path).is_file():
             raise InputError(v.mesh_path, "mesh file not found")
     job = {"views": [dataclasses.asdict(v) for v in views]}
-    return run_blender_script("render_calibration.py", job, threads=threads, quiet=quiet).get("views", [])
+    return run_blender_script("render_calibration.py", job, threads=threads, quiet=quiet,
+                              work_dir=work_dir).get("views", [])

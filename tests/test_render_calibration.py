@@ -1,16 +1,25 @@
 """Real Blender calibration renders at tiny sizes, checked against the exact refraction through a sphere."""
+import dataclasses
 import json
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
 
-import cv2
-
 from matting_render.analytic import sphere_refraction, sphere_rho
-from matting_render.graycode import CodeSpace
 from matting_render.decode import decode_folder
-from matting_render.render import MatteView, render_calibration
+from matting_render.errors import InputError
+from matting_render.graycode import CodeSpace
+from matting_render.render import (
+    MatteView,
+    SceneImage,
+    SceneObject,
+    from_dict,
+    render_calibration,
+)
+from matting_render.scene import Light
 
 W, H = 96, 72
 RADIUS, CENTER, SCREEN = 50.0, [5.0, -3.0, 400.0], 700.0
@@ -34,7 +43,7 @@ def renders(sphere_ply, tmp_path_factory):
                        out_dir=str(root / name), screen_depth=SCREEN, rho_samples=64)
              for name, K in Ks.items()]
     info = render_calibration(views)
-    return {name: (K, root / name, i) for (name, K), i in zip(Ks.items(), info)}
+    return {name: (K, root / name, i) for (name, K), i in zip(Ks.items(), info, strict=True)}
 
 
 @pytest.mark.parametrize("name", ["square", "aspect"])
@@ -74,10 +83,41 @@ def test_render_writes_manifest_and_only_the_roi(renders):
     assert info["renders"] == len(man["frames"]) + 3   # + white, black, rho
 
 
+def view_of(mesh, tmp_path):
+    return MatteView(mesh_path=str(mesh), R=np.eye(3).tolist(), t=[0, 0, 500],
+                     K=[[100, 0, 48], [0, 100, 36], [0, 0, 1]], width=W, height=H, out_dir=str(tmp_path / "o"),
+                     screen_depth=800)
+
+
 def test_missing_mesh_is_a_clear_error(tmp_path):
-    from matting_render.errors import InputError
-    v = MatteView(mesh_path=str(tmp_path / "nope.ply"), R=np.eye(3).tolist(), t=[0, 0, 500],
-                  K=[[100, 0, 48], [0, 100, 36], [0, 0, 1]], width=W, height=H, out_dir=str(tmp_path / "o"),
-                  screen_depth=800)
     with pytest.raises(InputError, match="nope.ply"):
-        render_calibration([v])
+        render_calibration([view_of(tmp_path / "nope.ply", tmp_path)])
+
+
+def test_bad_mesh_comes_back_from_blender_as_input_error(tmp_path):
+    """Found by the script inside Blender: the error record in the result file, not stderr, carries it."""
+    bad = tmp_path / "garbage.ply"
+    bad.write_bytes(b"ply\nformat nonsense\n\x00\x01")
+    work = tmp_path / "work"
+    with pytest.raises(InputError) as e:
+        render_calibration([view_of(bad, tmp_path)], work_dir=work)
+    assert e.value.path == str(bad) and e.value.problem.startswith("cannot read mesh")
+    assert json.loads((work / "render_calibration_result.json").read_text()) == {
+        "error": {"path": str(bad), "problem": e.value.problem}}
+    assert (work / "render_calibration_job.json").is_file()
+
+
+def test_jobs_round_trip_and_refuse_unknown_keys():
+    img = SceneImage(out_dir="o", K=np.eye(3).tolist(), width=4, height=3, screen_depth=700, background="b.png",
+                     world_color=[0.1, 0.2, 0.3], world_strength=1, rgb_samples=8, denoise=True,
+                     objects=[SceneObject("m.ply", np.eye(3).tolist(), [0, 0, 500], 1.5)],
+                     lights=[Light([0, 0, 0], 20.0, [1, 1, 1])])
+    d = json.loads(json.dumps(dataclasses.asdict(img)))
+    back = from_dict(SceneImage, d)
+    assert back == img and isinstance(back.objects[0], SceneObject) and isinstance(back.lights[0], Light)
+    assert type(back.screen_depth) is float and back.max_bounces == 16   # the default lives in the dataclass
+    with pytest.raises(InputError, match=r"job\.objects\[0\].*unknown SceneObject keys: colour"):
+        from_dict(SceneImage, dict(d, objects=[dict(d["objects"][0], colour=1)]), "job")
+    with pytest.raises(InputError, match="missing MatteView keys: out_dir"):
+        from_dict(MatteView, {k: v for k, v in dataclasses.asdict(view_of("m.ply", Path("."))).items()
+                              if k != "out_dir"})
