@@ -9,10 +9,11 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from matting_render import crosscheck as xc
 from matting_render import io
 from matting_render.analytic import sphere_refraction
 from matting_render.cli import main
+from matting_render.mitsuba_render import render_rho, trace_refraction
+from matting_render.mitsuba_setup import find_libllvm, select_variant
 
 W, H = 64, 48
 K = np.array([[110.0, 0.0, 31.3], [0.0, 110.0, 23.6], [0.0, 0.0, 1.0]])
@@ -65,8 +66,8 @@ def sphere_dataset(tmp_path_factory):
                                     "code": {"subpixel": 4, "margin": MARGIN},
                                     "renderer": {"engine": "analytic+mitsuba"}})
             flow, valid, mask = _analytic_matte(c)
-            rho = xc.render_rho(root / "models" / "obj_000001.ply", R, c, K, W, H, SCREEN, IOR, spp=2048,
-                                pixels=mask, margin_px=MARGIN, seed=12345)
+            rho = render_rho(root / "models" / "obj_000001.ply", R, c, K, W, H, SCREEN, IOR, spp=2048,
+                             pixels=mask, margin_px=MARGIN, seed=12345)
             stem = f"{im_id:06d}_{k:06d}"
             io.write_flow_exr(sc / "flow" / f"{stem}.exr", flow, valid)
             io.write_gray_exr(sc / "rho" / f"{stem}.exr", rho)
@@ -81,6 +82,7 @@ def _run(args):
     return CliRunner().invoke(main, ["crosscheck", *map(str, args)], catch_exceptions=False)
 
 
+@pytest.mark.mitsuba
 def test_tracer_matches_analytic_sphere(tmp_path):
     """(a) Mitsuba's refraction of a smooth 256x128 UV sphere against the exact two-Snell sphere, 96x72."""
     ply = tmp_path / "sphere.ply"
@@ -88,7 +90,7 @@ def test_tracer_matches_analytic_sphere(tmp_path):
     Kb = np.array([[110.0, 0, 47.3], [0, 110.0, 35.8], [0, 0, 1]])
     c = np.array([4.0, -3.0, 300.0])
     R = _rot((0.4, 0.3, -0.8))            # the UV poles off the optical axis; the sphere does not care
-    flow, valid, mask = xc.trace_refraction(ply, R, c, Kb, 96, 72, 600.0, 1.5)
+    flow, valid, mask = trace_refraction(ply, R, c, Kb, 96, 72, 600.0, 1.5)
     fa, va, ma = sphere_refraction(Kb, 96, 72, c, 55.0, 1.5, 600.0)
     assert ma.sum() > 1000
     assert (mask & ma).sum() / (mask | ma).sum() >= 0.995
@@ -101,15 +103,16 @@ def test_tracer_matches_analytic_sphere(tmp_path):
     assert not valid[~mask].any() and (flow[~valid] == 0).all()
 
 
+@pytest.mark.mitsuba
 def test_scalar_variant_traces_like_llvm(tmp_path):
     """The scalar_rgb fallback runs the same kernel ray by ray and gives the same answer."""
     ply = tmp_path / "sphere.ply"
     trimesh.creation.uv_sphere(radius=25.0, count=[64, 32]).export(ply)
     Ks = np.array([[28.0, 0, 11.3], [0, 28.0, 8.8], [0, 0, 1]])
     args = (ply, np.eye(3), (2.0, -1.0, 300.0), Ks, 24, 18, 600.0, 1.5)
-    f1, v1, m1 = xc.trace_refraction(*args, variant="llvm_ad_rgb")
-    f2, v2, m2 = xc.trace_refraction(*args, variant="scalar_rgb")
-    xc.select_variant("llvm_ad_rgb")
+    f1, v1, m1 = trace_refraction(*args, variant="llvm_ad_rgb")
+    f2, v2, m2 = trace_refraction(*args, variant="scalar_rgb")
+    select_variant("llvm_ad_rgb")
     assert m1.sum() > 5
     assert (m1 == m2).all() and (v1 == v2).all()
     assert np.abs(f1 - f2).max() < 1e-3
@@ -118,13 +121,14 @@ def test_scalar_variant_traces_like_llvm(tmp_path):
 def test_find_libllvm_takes_newest_usable(tmp_path):
     for name in ["libLLVM-15.so", "libLLVM-19.so", "libLLVM.so.17.1", "libLLVM-14.0.6.so.1"]:
         (tmp_path / name).write_bytes(b"")
-    assert xc.find_libllvm([str(tmp_path / "libLLVM*")]) == str(tmp_path / "libLLVM-19.so")
+    assert find_libllvm([str(tmp_path / "libLLVM*")]) == str(tmp_path / "libLLVM-19.so")
     (tmp_path / "libLLVM-19.so").unlink()
-    assert xc.find_libllvm([str(tmp_path / "libLLVM*")]) == str(tmp_path / "libLLVM.so.17.1")
+    assert find_libllvm([str(tmp_path / "libLLVM*")]) == str(tmp_path / "libLLVM.so.17.1")
     (tmp_path / "libLLVM.so.17.1").unlink()
-    assert xc.find_libllvm([str(tmp_path / "libLLVM*")]) is None    # 15 aborts drjit, 14 too old
+    assert find_libllvm([str(tmp_path / "libLLVM*")]) is None    # 15 aborts drjit, 14 too old
 
 
+@pytest.mark.mitsuba
 def test_crosscheck_passes_on_sphere_dataset(sphere_dataset, tmp_path):
     """(b) the command agrees with a dataset made from the analytic solution."""
     report = tmp_path / "rep.json"
@@ -140,6 +144,7 @@ def test_crosscheck_passes_on_sphere_dataset(sphere_dataset, tmp_path):
     assert "overall" in res.output and str(report) in res.output
 
 
+@pytest.mark.mitsuba
 def test_crosscheck_fails_on_shifted_flow(sphere_dataset, tmp_path):
     """(c) 2 px more dx in one instance fails that instance only."""
     ds = tmp_path / "ds"
@@ -155,6 +160,7 @@ def test_crosscheck_fails_on_shifted_flow(sphere_dataset, tmp_path):
     assert abs(rep["instances"][1]["epe_median"] - 2.0) < 0.1
 
 
+@pytest.mark.mitsuba
 def test_crosscheck_fails_on_wrong_ior(sphere_dataset, tmp_path):
     """(d) scene_rfa.json says 1.4 while the matte was made with 1.5."""
     ds = tmp_path / "ds"
@@ -172,6 +178,7 @@ def test_crosscheck_fails_on_wrong_ior(sphere_dataset, tmp_path):
     assert all(r["epe_median"] > 0.25 for r in rep["instances"])
 
 
+@pytest.mark.mitsuba
 def test_crosscheck_missing_file_is_input_error(sphere_dataset, tmp_path):
     ds = tmp_path / "ds"
     shutil.copytree(sphere_dataset, ds)
@@ -182,13 +189,26 @@ def test_crosscheck_missing_file_is_input_error(sphere_dataset, tmp_path):
     assert not (tmp_path / "r.json").exists()
 
 
+@pytest.mark.mitsuba
+def test_crosscheck_without_scene_rfa_is_input_error(sphere_dataset, tmp_path):
+    """The screen depth and IOR come from scene_rfa.json: without it the command refuses, naming the file."""
+    ds = tmp_path / "ds"
+    shutil.copytree(sphere_dataset, ds)
+    (ds / "test" / "000000" / "scene_rfa.json").unlink()
+    res = _run([ds, "--split", "test", "--report", tmp_path / "r.json"])
+    assert res.exit_code == 2
+    assert "000000/scene_rfa.json: file not found" in res.output
+    assert not (tmp_path / "r.json").exists()
+
+
+@pytest.mark.mitsuba
 def test_tir_stop_invalidates_only_tir_pixels(tmp_path):
     """--tir stop (Cycles' Refraction BSDF) drops the pixels whose path totally reflects, nothing else."""
     ply = tmp_path / "box.ply"
     trimesh.creation.box(extents=(40.0, 40.0, 40.0)).export(ply)
     args = (ply, _rot((0.6, 0.8, 0.0)), (0.0, 0.0, 250.0), K, W, H, 450.0, 1.5)
-    f1, v1, m1 = xc.trace_refraction(*args)
-    f2, v2, m2 = xc.trace_refraction(*args, tir_reflects=False)
+    f1, v1, m1 = trace_refraction(*args)
+    f2, v2, m2 = trace_refraction(*args, tir_reflects=False)
     assert (m1 == m2).all() and m1.sum() > 300
     assert (v2 <= v1).all() and v2.sum() < v1.sum()
     assert (f1[v2] == f2[v2]).all()
