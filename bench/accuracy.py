@@ -8,7 +8,8 @@
   .venv/bin/python bench/accuracy.py --data DATA --snapshots full=RUN/snaps --snapshots geometric=RUN2/snaps
 
 Writes OUT/accuracy.{md,json} (the table; OUT/curve.{md,json,png} for --snapshots) beside each variant's
-evaluation (OUT/VARIANT/eval/), and prints whether the paper's ordering holds: full > without compositing > without flow, and refractive > geometric.
+evaluation (OUT/VARIANT/eval/), and prints whether the paper's ordering holds: full > without compositing > without
+flow, and refractive > geometric.
 Not a test: numbers depend on the data and the training budget.
 """
 from __future__ import annotations
@@ -81,40 +82,17 @@ def snapshot_files(folder: Path) -> list[tuple[int, Path]]:
 
 
 def plot_curve(points: dict[str, list[tuple[int, float, float]]], png: Path) -> None:
-    """ADD(-S) at 0.1 d (solid) and AR (dashed) in % against iteration, one colour per run (OpenCV)."""
-    import cv2
-    import numpy as np
+    """ADD(-S) at 0.1 d (solid) and AR (dashed) in % against iteration, one colour per run."""
+    from reflow6d.plots import Series, line_plot
 
-    from matting_render.io import write_png
-
-    W, H, L, R, T, B = 900, 420, 60, 170, 20, 40
-    img = np.full((H, W, 3), 255, np.uint8)
-    xmax = max(it for pts in points.values() for it, _, _ in pts) or 1
-    X = lambda it: int(L + it / xmax * (W - L - R))            # noqa: E731
-    Y = lambda pct: int(T + (100 - pct) / 100 * (H - T - B))   # noqa: E731
-    cv2.rectangle(img, (L, T), (W - R, H - B), (0, 0, 0), 1)
-    for pct in range(0, 101, 20):
-        cv2.line(img, (L, Y(pct)), (W - R, Y(pct)), (225, 225, 225), 1)
-        cv2.putText(img, f"{pct}", (L - 30, Y(pct) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    cv2.putText(img, f"iteration (0 .. {xmax})", (L, H - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    palette = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148)]
+    series = []
     for j, (name, pts) in enumerate(points.items()):
-        col = palette[j % len(palette)]
-        for k, dashed in ((1, False), (2, True)):
-            xy = [(X(p[0]), Y(100 * p[k])) for p in pts if p[k] is not None]
-            for a, b in zip(xy, xy[1:]):
-                if dashed:
-                    for f in np.linspace(0, 1, 12)[::2]:
-                        g = min(1.0, f + 1 / 11)
-                        cv2.line(img, (int(a[0] + f * (b[0] - a[0])), int(a[1] + f * (b[1] - a[1]))),
-                                 (int(a[0] + g * (b[0] - a[0])), int(a[1] + g * (b[1] - a[1]))), col, 2, cv2.LINE_AA)
-                else:
-                    cv2.line(img, a, b, col, 2, cv2.LINE_AA)
-            for q in xy:
-                cv2.circle(img, q, 3, col, -1, cv2.LINE_AA)
-        cv2.putText(img, f"{name}: ADD(-S)", (W - R + 10, T + 16 + 36 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1)
-        cv2.putText(img, "  - - AR", (W - R + 10, T + 34 + 36 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1)
-    write_png(png, img, rgb=False)
+        ar = [p for p in pts if p[2] is not None]   # AR is None where VSD was skipped: join the others
+        series += [Series(f"{name}: ADD(-S) 0.1d", [p[0] for p in pts], [100 * p[1] for p in pts], color=j,
+                          width=2, markers=True),
+                   Series(f"{name}: AR", [p[0] for p in ar], [100 * p[2] for p in ar], color=j, dashed=True,
+                          width=2, markers=True)]
+    line_plot(png, series, ylabel="recall (%)", x_range=(0, None), y_range=(0, 100))
 
 
 @click.command()

@@ -6,7 +6,6 @@ workers. Writes a table and bench/results/render_dataset.json. Target: >= 600 vi
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import shutil

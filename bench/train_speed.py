@@ -21,11 +21,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from matting_render import io
+from reflow6d.config import Config
 from reflow6d.infer import Predictor
 from reflow6d.losses import PoseLossContext, compute_losses
 from reflow6d.model import ReFlow6D
 from reflow6d.ranger import Ranger
-from reflow6d.train import Config
 
 OUT = Path(__file__).resolve().parent / "results" / "train_speed.json"
 

@@ -1,6 +1,7 @@
-# ReFlow6D training config. Every key is checked: an unknown key or a wrong type stops with exit code 2.
+# ReFlow6D training config (docs/CONFIG.md). Every key is checked: an unknown key, a wrong type or a value out of
+# range stops with exit code 2. Another file may start from this one with `base: reflow6d.yaml` (reflow6d_cpu.yaml).
 # Numbers follow GDR-Net / GDRNPP and the ReFlow6D paper (../shared/REFERENCE.md).
-# CPU runs: --set data.input_res=128 --set model.head_channels=128 (bench/train_speed.py has the timings).
+# CPU runs: configs/reflow6d_cpu.yaml (bench/train_speed.py has the timings).
 # Short runs: scale train.warmup_iters (absolute) with train.iterations.
 model:
   backbone: resnet18        # resnet18 | resnet34 | timm:<name> (e.g. timm:convnext_base, needs timm)
@@ -10,7 +11,7 @@ model:
   use_flow: true            # ablation: false = no flow
   use_rho: true             # ablation: false = no rho
   pnp_coord2d: false        # add normalised 2D image coordinates to the Patch-PnP input
-  n_regions: 64
+  n_regions: 64             # surface regions: head classes and the data loader's region targets
 data:
   split: train_pbr
   input_res: 256            # maps are input_res / 4
@@ -22,7 +23,6 @@ data:
   bg_replace: 0.5           # probability of a new background composited through the GT matte
   bg_folder: ""             # folder of photos; empty = procedural backgrounds
   n_model_points: 3000
-  n_regions: 64
   cache: false
   num_workers: 0
   augment: true

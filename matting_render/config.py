@@ -11,9 +11,9 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from .errors import InputError
+from .validation import boolean, check_keys, choice, err, number, number_range, read_yaml, section
 
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 ROTATIONS = ("uniform", "upright")
@@ -91,60 +91,128 @@ class DatasetConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    def with_views(self, views: int) -> "DatasetConfig":
+    def with_views(self, views: int) -> DatasetConfig:
         splits = {k: dataclasses.replace(s, views=views) for k, s in self.splits.items()}
         return dataclasses.replace(self, splits=splits)
 
 
 # ----------------------------------------------------------------------------------------------- parsing
-def _err(path, where: str, problem: str):
-    return InputError(path, f"{where}: {problem}" if where else problem)
+def parse_config(data: dict, path="<config>") -> DatasetConfig:
+    """Validate a config dict (as read from YAML) into a DatasetConfig. Raises InputError naming `path`."""
+    path = Path(path)
+    _check_top_level(path, data)
+    camera = _parse_camera(path, data["camera"])
+    objects = _parse_objects(path, data["objects"])
+    splits = _parse_splits(path, data["splits"])
+    scene = _parse_scene(path, data.get("scene"))
+    render = _parse_render(path, data.get("render"))
+    units = choice(path, "model_units", data.get("model_units", "mm"), tuple(UNITS_TO_MM))
+    models_dir = data.get("models_dir")
+    if models_dir is not None:
+        models_dir = str(_existing_dir(path, models_dir, "models_dir is not a folder"))
+    cfg = DatasetConfig(name=data["name"], camera=camera, objects=objects, splits=splits, scene=scene,
+                        render=render, models_dir=models_dir, model_units=units, path=str(path))
+    return dataclasses.replace(cfg, objects=tuple(_resolve_object(o, cfg, path) for o in cfg.objects))
 
 
-def _check_keys(path, where: str, data: dict, cls) -> None:
-    known = {f.name for f in dataclasses.fields(cls)} - {"path"}
-    for key in data:
-        if key not in known:
-            raise _err(path, where, f"unknown key '{key}' (known: {', '.join(sorted(known))})")
-
-
-def _num(path, where, v, kind=float, lo=None, hi=None, lo_open=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or (kind is int and not isinstance(v, int)):
-        raise _err(path, where, f"expected {'an integer' if kind is int else 'a number'}, got {v!r}")
-    v = kind(v)
-    if lo is not None and (v < lo or (lo_open and v == lo)):
-        raise _err(path, where, f"must be {'>' if lo_open else '>='} {lo}, got {v}")
-    if hi is not None and v > hi:
-        raise _err(path, where, f"must be <= {hi}, got {v}")
-    return v
-
-
-def _range(path, where, v, kind=float, lo=None):
-    """A [min, max] pair (a scalar means min == max)."""
-    if isinstance(v, (int, float)) and not isinstance(v, bool):
-        v = [v, v]
-    if not isinstance(v, (list, tuple)) or len(v) != 2:
-        raise _err(path, where, f"expected [min, max], got {v!r}")
-    a, b = (_num(path, where, x, kind, lo) for x in v)
-    if a > b:
-        raise _err(path, where, f"min {a} > max {b}")
-    return (a, b)
-
-
-def _section(path, where, data, cls, convert: dict) -> Any:
-    if data is None:
-        data = {}
+def _check_top_level(path: Path, data) -> None:
     if not isinstance(data, dict):
-        raise _err(path, where, f"expected a mapping, got {type(data).__name__}")
-    _check_keys(path, where, data, cls)
-    kwargs = {}
-    for key, value in data.items():
-        fn = convert.get(key)
-        kwargs[key] = fn(f"{where}.{key}" if where else key, value) if fn else value
-    try:
-        return cls(**kwargs)
-    except TypeError as e:  # a missing required key
-        raise _err(path, where, str(e).split("__init__() ")[-1]) from None
+        raise InputError(path, "config must be a YAML mapping")
+    check_keys(path, "", data, DatasetConfig)
+    for key in ("name", "camera", "objects", "splits"):
+        if key not in data:
+            raise InputError(path, f"missing required key '{key}'")
+    if not isinstance(data["name"], str) or not data["name"]:
+        raise InputError(path, "name: expected a non-empty string")
+
+
+def _existing_dir(path: Path, value, problem: str) -> Path:
+    """`value` resolved against the config's folder; it must be a folder."""
+    d = Path(value)
+    d = d if d.is_absolute() else path.parent / d
+    if not d.is_dir():
+        raise InputError(d, problem)
+    return d.resolve()
+
+
+def _parse_camera(P: Path, data) -> CameraConfig:
+    return section(P, "camera", data, CameraConfig, {
+        "width": lambda w, v: number(P, w, v, int, 1), "height": lambda w, v: number(P, w, v, int, 1),
+        "fx": lambda w, v: number(P, w, v, float, 0, lo_open=True),
+        "fy": lambda w, v: number(P, w, v, float, 0, lo_open=True),
+        "cx": lambda w, v: number(P, w, v), "cy": lambda w, v: number(P, w, v)})
+
+
+def _parse_objects(P: Path, objs_raw) -> tuple[ObjectConfig, ...]:
+    if not isinstance(objs_raw, list) or not objs_raw:
+        raise InputError(P, "objects: expected a non-empty list of names or mappings")
+    objects = []
+    for i, o in enumerate(objs_raw):
+        where = f"objects[{i}]"
+        oc = section(P, where, {"name": o} if isinstance(o, str) else o, ObjectConfig, {
+            "ior": lambda w, v: number(P, w, v, float, 1.0),
+            "symmetries_discrete": lambda w, v: _symmetries(P, w, v),
+            "symmetries_continuous": lambda w, v: _continuous_symmetries(P, w, v)})
+        if not isinstance(oc.name, str) or not oc.name.replace("_", "").isalnum():
+            raise InputError(P, f"{where}.name: expected a name like bottle_0, got {oc.name!r}")
+        objects.append(oc)
+    names = [o.name for o in objects]
+    if len(set(names)) != len(names):
+        raise InputError(P, "objects: duplicate names")
+    return tuple(objects)
+
+
+def _parse_splits(P: Path, splits_raw) -> dict[str, SplitConfig]:
+    if not isinstance(splits_raw, dict) or not splits_raw:
+        raise InputError(P, "splits: expected a mapping split -> {views, seed}")
+    splits = {}
+    for k, v in splits_raw.items():
+        if k not in SPLITS:
+            raise InputError(P, f"splits: unknown split '{k}' (known: {', '.join(SPLITS)})")
+        splits[k] = section(P, f"splits.{k}", v, SplitConfig, {
+            "views": lambda w, v: number(P, w, v, int, 0), "seed": lambda w, v: number(P, w, v, int, 0)})
+    seeds = [s.seed for s in splits.values()]
+    if len(set(seeds)) != len(seeds):
+        raise InputError(P, "splits: seeds must differ between splits (disjoint scenes)")
+    return splits
+
+
+def _parse_scene(P: Path, data) -> SceneConfig:
+    scene = section(P, "scene", data, SceneConfig, {
+        "distance_mm": lambda w, v: number_range(P, w, v, float, 1.0),
+        "rotation": lambda w, v: choice(P, w, v, ROTATIONS),
+        "elevation_deg": lambda w, v: number_range(P, w, v, float, 0.0),
+        "objects_per_image": lambda w, v: number_range(P, w, v, int, 1),
+        "distractors": lambda w, v: number_range(P, w, v, int, 0),
+        "min_visible_fraction": lambda w, v: number(P, w, v, float, 0.0, 1.0),
+        "screen_offset_mm": lambda w, v: number(P, w, v, float, 0.0, lo_open=True),
+        "screen_depth_mm": lambda w, v: None if v is None else number(P, w, v, float, 0.0, lo_open=True),
+        "max_tries": lambda w, v: number(P, w, v, int, 1)})
+    # every object centre lies at camera z >= distance_mm[0] and has a volume: a screen there or nearer is
+    # never behind all of them (scene.sample_scene would redraw until it gives up)
+    if scene.screen_depth_mm is not None and scene.screen_depth_mm <= scene.distance_mm[0]:
+        raise InputError(P, f"scene.screen_depth_mm: {scene.screen_depth_mm} mm is not behind the objects "
+                            f"(their centres stand at {scene.distance_mm[0]} mm or farther, scene.distance_mm)")
+    return scene
+
+
+def _parse_render(P: Path, data) -> RenderConfig:
+    render = section(P, "render", data, RenderConfig, {
+        "ior": lambda w, v: number(P, w, v, float, 1.0),
+        "backgrounds": lambda w, v: choice(P, w, v, ("procedural", "dir")),
+        "rgb_samples": lambda w, v: number(P, w, v, int, 1),
+        "denoise": lambda w, v: boolean(P, w, v),
+        "rho_samples": lambda w, v: number(P, w, v, int, 1),
+        "code_subpixel": lambda w, v: number(P, w, v, int, 1, 16),
+        "code_margin": lambda w, v: number(P, w, v, int, 0),
+        "light_count": lambda w, v: number_range(P, w, v, int, 0),
+        "world_strength": lambda w, v: number_range(P, w, v, float, 0.0)})
+    if render.backgrounds == "dir":
+        if not render.backgrounds_dir:
+            raise InputError(P, "render.backgrounds is 'dir' but render.backgrounds_dir is not set")
+        d = _existing_dir(P, render.backgrounds_dir, "render.backgrounds_dir is not a folder")
+        render = dataclasses.replace(render, backgrounds_dir=str(d))
+    return render
 
 
 def _resolve_object(o: ObjectConfig, cfg_like, cfg_path: Path) -> ObjectConfig:
@@ -161,127 +229,15 @@ def _resolve_object(o: ObjectConfig, cfg_like, cfg_path: Path) -> ObjectConfig:
     return dataclasses.replace(o, file=str(p.resolve()))
 
 
-def parse_config(data: dict, path="<config>") -> DatasetConfig:
-    """Validate a config dict (as read from YAML) into a DatasetConfig. Raises InputError naming `path`."""
-    path = Path(path)
-    if not isinstance(data, dict):
-        raise InputError(path, "config must be a YAML mapping")
-    _check_keys(path, "", data, DatasetConfig)
-    for key in ("name", "camera", "objects", "splits"):
-        if key not in data:
-            raise InputError(path, f"missing required key '{key}'")
-
-    name = data["name"]
-    if not isinstance(name, str) or not name:
-        raise InputError(path, "name: expected a non-empty string")
-
-    P = path
-    cam = _section(P, "camera", data["camera"], CameraConfig, {
-        "width": lambda w, v: _num(P, w, v, int, 1), "height": lambda w, v: _num(P, w, v, int, 1),
-        "fx": lambda w, v: _num(P, w, v, float, 0, lo_open=True),
-        "fy": lambda w, v: _num(P, w, v, float, 0, lo_open=True),
-        "cx": lambda w, v: _num(P, w, v), "cy": lambda w, v: _num(P, w, v)})
-
-    objs_raw = data["objects"]
-    if not isinstance(objs_raw, list) or not objs_raw:
-        raise InputError(path, "objects: expected a non-empty list of names or mappings")
-    objects = []
-    for i, o in enumerate(objs_raw):
-        where = f"objects[{i}]"
-        if isinstance(o, str):
-            o = {"name": o}
-        oc = _section(P, where, o, ObjectConfig, {
-            "ior": lambda w, v: _num(P, w, v, float, 1.0),
-            "symmetries_discrete": lambda w, v: _symmetries(P, w, v),
-            "symmetries_continuous": lambda w, v: _continuous_symmetries(P, w, v)})
-        if not isinstance(oc.name, str) or not oc.name.replace("_", "").isalnum():
-            raise InputError(path, f"{where}.name: expected a name like bottle_0, got {oc.name!r}")
-        objects.append(oc)
-    names = [o.name for o in objects]
-    if len(set(names)) != len(names):
-        raise InputError(path, "objects: duplicate names")
-
-    splits_raw = data["splits"]
-    if not isinstance(splits_raw, dict) or not splits_raw:
-        raise InputError(path, "splits: expected a mapping split -> {views, seed}")
-    splits = {}
-    for k, v in splits_raw.items():
-        if k not in SPLITS:
-            raise InputError(path, f"splits: unknown split '{k}' (known: {', '.join(SPLITS)})")
-        splits[k] = _section(P, f"splits.{k}", v, SplitConfig, {
-            "views": lambda w, v: _num(P, w, v, int, 0), "seed": lambda w, v: _num(P, w, v, int, 0)})
-    seeds = [s.seed for s in splits.values()]
-    if len(set(seeds)) != len(seeds):
-        raise InputError(path, "splits: seeds must differ between splits (disjoint scenes)")
-
-    scene = _section(P, "scene", data.get("scene"), SceneConfig, {
-        "distance_mm": lambda w, v: _range(P, w, v, float, 1.0),
-        "rotation": lambda w, v: _choice(P, w, v, ROTATIONS),
-        "elevation_deg": lambda w, v: _range(P, w, v, float, 0.0),
-        "objects_per_image": lambda w, v: _range(P, w, v, int, 1),
-        "distractors": lambda w, v: _range(P, w, v, int, 0),
-        "min_visible_fraction": lambda w, v: _num(P, w, v, float, 0.0, 1.0),
-        "screen_offset_mm": lambda w, v: _num(P, w, v, float, 0.0, lo_open=True),
-        "screen_depth_mm": lambda w, v: None if v is None else _num(P, w, v, float, 0.0, lo_open=True),
-        "max_tries": lambda w, v: _num(P, w, v, int, 1)})
-    if scene.objects_per_image[1] > len(objects):
-        pass  # objects may repeat in one image; nothing to check
-
-    render = _section(P, "render", data.get("render"), RenderConfig, {
-        "ior": lambda w, v: _num(P, w, v, float, 1.0),
-        "backgrounds": lambda w, v: _choice(P, w, v, ("procedural", "dir")),
-        "rgb_samples": lambda w, v: _num(P, w, v, int, 1),
-        "denoise": lambda w, v: _bool(P, w, v),
-        "rho_samples": lambda w, v: _num(P, w, v, int, 1),
-        "code_subpixel": lambda w, v: _num(P, w, v, int, 1, 16),
-        "code_margin": lambda w, v: _num(P, w, v, int, 0),
-        "light_count": lambda w, v: _range(P, w, v, int, 0),
-        "world_strength": lambda w, v: _range(P, w, v, float, 0.0)})
-    if render.backgrounds == "dir":
-        if not render.backgrounds_dir:
-            raise InputError(path, "render.backgrounds is 'dir' but render.backgrounds_dir is not set")
-        d = Path(render.backgrounds_dir)
-        d = d if d.is_absolute() else path.parent / d
-        if not d.is_dir():
-            raise InputError(d, "render.backgrounds_dir is not a folder")
-        render = dataclasses.replace(render, backgrounds_dir=str(d.resolve()))
-
-    units = data.get("model_units", "mm")
-    _choice(P, "model_units", units, tuple(UNITS_TO_MM))
-    models_dir = data.get("models_dir")
-    if models_dir is not None:
-        d = Path(models_dir)
-        d = d if d.is_absolute() else path.parent / d
-        if not d.is_dir():
-            raise InputError(d, "models_dir is not a folder")
-        models_dir = str(d.resolve())
-
-    cfg = DatasetConfig(name=name, camera=cam, objects=tuple(objects), splits=splits, scene=scene,
-                        render=render, models_dir=models_dir, model_units=units, path=str(path))
-    return dataclasses.replace(cfg, objects=tuple(_resolve_object(o, cfg, path) for o in cfg.objects))
-
-
-def _choice(path, where, v, options):
-    if v not in options:
-        raise _err(path, where, f"expected one of {', '.join(options)}, got {v!r}")
-    return v
-
-
-def _bool(path, where, v):
-    if not isinstance(v, bool):
-        raise _err(path, where, f"expected true or false, got {v!r}")
-    return v
-
-
 def _symmetries(path, where, v):
     if not isinstance(v, list):
-        raise _err(path, where, "expected a list of 4x4 transforms (16 numbers each, row-major, mm)")
+        raise err(path, where, "expected a list of 4x4 transforms (16 numbers each, row-major, mm)")
     out = []
     for s in v:
         flat = [x for row in s for x in row] if s and isinstance(s[0], list) else s
         if len(flat) != 16:
-            raise _err(path, where, "each symmetry must have 16 numbers (4x4 row-major)")
-        out.append([_num(path, where, x) for x in flat])
+            raise err(path, where, "each symmetry must have 16 numbers (4x4 row-major)")
+        out.append([number(path, where, x) for x in flat])
     return out
 
 
@@ -291,38 +247,29 @@ def _continuous_symmetries(path, where, v):
     if v is None:
         return None
     if not isinstance(v, list):
-        raise _err(path, where, "expected a list of {axis: [x, y, z], offset: [x, y, z]} (offset in mm)")
+        raise err(path, where, "expected a list of {axis: [x, y, z], offset: [x, y, z]} (offset in mm)")
     out = []
     for i, s in enumerate(v):
         w = f"{where}[{i}]"
         if not isinstance(s, dict) or "axis" not in s or set(s) - {"axis", "offset"}:
-            raise _err(path, w, "expected {axis: [x, y, z]} with an optional offset: [x, y, z] (mm)")
+            raise err(path, w, "expected {axis: [x, y, z]} with an optional offset: [x, y, z] (mm)")
         vec = {}
         for key in ("axis", "offset"):
             val = s.get(key, [0, 0, 0])
             if not isinstance(val, list) or len(val) != 3:
-                raise _err(path, f"{w}.{key}", f"expected 3 numbers, got {val!r}")
-            vec[key] = [_num(path, f"{w}.{key}", x) for x in val]
+                raise err(path, f"{w}.{key}", f"expected 3 numbers, got {val!r}")
+            vec[key] = [number(path, f"{w}.{key}", x) for x in val]
         norm = math.sqrt(sum(x * x for x in vec["axis"]))
         if norm == 0:
-            raise _err(path, f"{w}.axis", "must not be the zero vector")
+            raise err(path, f"{w}.axis", "must not be the zero vector")
         out.append({"axis": [x / norm for x in vec["axis"]], "offset": vec["offset"]})
     return out
 
 
 def load_config(path, models_dir=None) -> DatasetConfig:
     """Read and validate a YAML dataset config; `models_dir` (from the command line) replaces the config's."""
-    import yaml
-
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "config file not found")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark else ""
-        raise InputError(path, f"not valid YAML{where}") from None
+    data = read_yaml(path)
     if models_dir is not None and isinstance(data, dict):
         data = dict(data, models_dir=str(Path(models_dir).resolve()))
     return parse_config(data, path.resolve())

@@ -24,11 +24,11 @@ class Predictor:
         self.model.eval().to(memory_format=torch.channels_last)
 
     @classmethod
-    def from_checkpoint(cls, path, device: str = "cpu") -> "Predictor":
+    def from_checkpoint(cls, path, device: str = "cpu") -> Predictor:
         import torch
 
+        from .config import config_from_checkpoint
         from .model import ReFlow6D
-        from .train import config_from_dict
 
         path = Path(path)
         if not path.is_file():
@@ -39,7 +39,7 @@ class Predictor:
             raise InputError(path, f"cannot read checkpoint ({e})") from None
         if not isinstance(st, dict) or {"config", "obj_ids", "state_dict"} - set(st):
             raise InputError(path, "not a reflow6d checkpoint (needs config, obj_ids, state_dict)")
-        cfg = config_from_dict(st["config"], path)
+        cfg = config_from_checkpoint(st["config"], path)
         model = ReFlow6D(cfg.model, cfg.data.input_res)
         model.load_state_dict(st["state_dict"])
         model.to(device)

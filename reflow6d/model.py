@@ -6,7 +6,6 @@ FC 1024, FC 256, rot6d (6) + SITE (3). Geometric baseline (GDR-Net): xyz coordin
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -16,18 +15,7 @@ import torch.nn.functional as F
 from matting_render.errors import InputError
 
 from . import geometry
-
-
-@dataclass
-class ModelConfig:
-    backbone: str = "resnet18"     # resnet18 | resnet34 | timm:<name> (timm must be installed)
-    backbone_ckpt: str = ""        # optional torchvision / timm state-dict file for the backbone
-    head_channels: int = 256
-    mode: str = "refractive"       # refractive | geometric (GDR-Net xyz baseline)
-    use_flow: bool = True          # ablation switches: drop flow / rho from head, losses and Patch-PnP
-    use_rho: bool = True
-    pnp_coord2d: bool = False      # concatenate normalised 2D image coordinates to the Patch-PnP input
-    n_regions: int = 64
+from .config import ModelConfig
 
 
 # ------------------------------------------------------------------------------------------------ backbone

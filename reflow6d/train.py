@@ -1,145 +1,25 @@
-"""`reflow6d train`: typed config, Ranger, warm-up / flat / cosine schedule, checkpoints + resume, CSV + PNG log.
+"""`reflow6d train`: Ranger, warm-up / flat / cosine schedule, checkpoints + resume, CSV + PNG log.
 
-CPU by default, CUDA when present; under `torchrun --nproc_per_node N -m reflow6d.cli train ...` it runs
-DistributedDataParallel (one process per GPU, NCCL; gloo on CPU).
+The typed config is reflow6d.config. CPU by default, CUDA when present; under
+`torchrun --nproc_per_node N -m reflow6d.cli train ...` it runs DistributedDataParallel (one process per GPU, NCCL;
+gloo on CPU).
 """
 from __future__ import annotations
 
 import csv
-import dataclasses
 import math
 import os
 import random
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
-import numpy as np
 
 from matting_render import io
 from matting_render.errors import InputError
 
-ABLATIONS = ("no_flow", "no_rho", "no_composite", "geometric")
-
-
-@dataclass
-class TrainConfig:
-    iterations: int = 40000
-    batch_size: int = 8            # per process (torchrun: each GPU takes batch_size)
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    warmup_iters: int = 1000
-    warmup_factor: float = 0.001
-    anneal_point: float = 0.72     # flat until this fraction of the iterations, then cosine to 0
-    log_every: int = 10
-    ckpt_every: int = 1000
-    seed: int = 0
-    device: str = "auto"           # auto | cpu | cuda | cuda:N
-
-
-def _section(name):
-    # the section dataclasses live beside their code (which imports torch); imported here lazily so that
-    # `reflow6d --help` stays torch-free
-    def make():
-        if name == "model":
-            from .model import ModelConfig as C
-        elif name == "data":
-            from .data import DataConfig as C
-        else:
-            from .losses import LossConfig as C
-        return C()
-
-    return field(default_factory=make)
-
-
-@dataclass
-class Config:
-    model: ModelConfig = _section("model")  # noqa: F821 (annotations are strings)
-    data: DataConfig = _section("data")  # noqa: F821
-    loss: LossConfig = _section("loss")  # noqa: F821
-    train: TrainConfig = field(default_factory=TrainConfig)
-
-
-# ------------------------------------------------------------------------------------------------ config
-def _coerce(path, key, value, typ):
-    if typ is bool:
-        if isinstance(value, bool):
-            return value
-    elif typ is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif typ is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        if isinstance(value, str):  # YAML 1.1 reads '1e-4' (no dot) as a string
-            try:
-                return float(value)
-            except ValueError:
-                pass
-    elif typ is str:
-        if isinstance(value, str):
-            return value
-        if value is None:
-            return ""
-    raise InputError(path, f"{key}: expected {typ.__name__}, got {value!r}")
-
-
-def config_from_dict(d: dict, path="config") -> Config:
-    """Nested dict -> Config. Unknown sections or keys and wrongly typed values are InputErrors."""
-    if not isinstance(d, dict):
-        raise InputError(path, "config must be a mapping of sections")
-    cfg = Config()
-    sections = {f.name: f for f in dataclasses.fields(Config)}
-    for sec, vals in d.items():
-        if sec not in sections:
-            raise InputError(path, f"unknown config section {sec!r} (known: {sorted(sections)})")
-        obj = getattr(cfg, sec)
-        fields = {f.name: f for f in dataclasses.fields(obj)}
-        for key, value in (vals or {}).items():
-            if key not in fields:
-                raise InputError(path, f"unknown config key {sec}.{key} (known: {sorted(fields)})")
-            typ = {"bool": bool, "int": int, "float": float, "str": str}[str(fields[key].type)]
-            setattr(obj, key, _coerce(path, f"{sec}.{key}", value, typ))
-    return cfg
-
-
-def load_config(path, overrides=()) -> Config:
-    """YAML file + 'section.key=value' overrides (values parsed as YAML) -> validated Config."""
-    import yaml
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "config file not found")
-    try:
-        d = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise InputError(path, f"not valid YAML ({e})") from None
-    for ov in overrides:
-        if "=" not in ov or "." not in ov.split("=", 1)[0]:
-            raise InputError(ov, "override must look like section.key=value")
-        k, v = ov.split("=", 1)
-        sec, key = k.split(".", 1)
-        d.setdefault(sec, {})
-        if not isinstance(d[sec], dict):
-            raise InputError(path, f"section {sec} is not a mapping")
-        d[sec][key] = yaml.safe_load(v)
-    return config_from_dict(d, path)
-
-
-def apply_ablations(cfg: Config, ablations) -> Config:
-    for a in ablations:
-        if a == "no_flow":
-            cfg.model.use_flow = False
-        elif a == "no_rho":
-            cfg.model.use_rho = False
-        elif a == "no_composite":
-            cfg.loss.no_composite = True
-        elif a == "geometric":
-            cfg.model.mode = "geometric"
-        else:
-            raise InputError(a, f"unknown ablation (known: {', '.join(ABLATIONS)})")
-    return cfg
+from .config import ABLATIONS, Config, apply_ablations, check, load_config
 
 
 def lr_factor(it: int, total: int, warmup_iters: int, warmup_factor: float, anneal_point: float) -> float:
@@ -154,46 +34,7 @@ def lr_factor(it: int, total: int, warmup_iters: int, warmup_factor: float, anne
     return f
 
 
-# ------------------------------------------------------------------------------------------------ logging
-def plot_curves(csv_path, png_path) -> None:
-    """Loss curves (log scale) drawn with OpenCV: one colour per column, legend on the right."""
-    import cv2
-
-    with open(csv_path) as f:
-        rows = list(csv.DictReader(f))
-    if len(rows) < 1:
-        return
-    keys = [k for k in rows[0] if k not in ("iteration", "lr", "time_s")]
-    its = np.array([float(r["iteration"]) for r in rows])
-    W, H, L, R, T, B = 1000, 520, 70, 190, 20, 40
-    img = np.full((H, W, 3), 255, np.uint8)
-    vals = {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows]) for k in keys}
-    allv = np.concatenate([v[np.isfinite(v) & (v > 0)] for v in vals.values()] + [np.array([1e-3, 1.0])])
-    lo, hi = np.log10(allv.min()), np.log10(allv.max())
-    x0, x1 = its.min(), max(its.max(), its.min() + 1)
-    X = lambda i: (L + (i - x0) / (x1 - x0) * (W - L - R)).astype(np.int32)  # noqa: E731
-    Y = lambda v: (T + (hi - np.log10(v)) / max(hi - lo, 1e-6) * (H - T - B)).astype(np.int32)  # noqa: E731
-    cv2.rectangle(img, (L, T), (W - R, H - B), (0, 0, 0), 1)
-    for e in range(int(np.floor(lo)), int(np.ceil(hi)) + 1):
-        if lo <= e <= hi:
-            y = int(Y(np.array(10.0 ** e)))
-            cv2.line(img, (L, y), (W - R, y), (220, 220, 220), 1)
-            cv2.putText(img, f"1e{e}", (5, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    cv2.putText(img, f"iteration {int(x0)} .. {int(x1)}", (L, H - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    palette = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140),
-               (194, 119, 227), (127, 127, 127), (34, 189, 188), (207, 190, 23), (0, 0, 0), (0, 0, 139)]
-    for j, k in enumerate(keys):
-        col = palette[j % len(palette)]
-        v = vals[k]
-        ok = np.isfinite(v) & (v > 0)
-        if ok.sum() >= 2:
-            pts = np.stack([X(its[ok]), Y(v[ok])], -1).reshape(-1, 1, 2)
-            cv2.polylines(img, [pts], False, col, 2 if k in ("total", "rot_err_deg") else 1, cv2.LINE_AA)
-        cv2.putText(img, k, (W - R + 10, T + 16 + 18 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1)
-    io.write_png(png_path, img, rgb=False)
-
-
-# ------------------------------------------------------------------------------------------------ training
+# ------------------------------------------------------------------------------------------------ setup
 def _setup_distributed(device_opt: str):
     import torch
     import torch.distributed as dist
@@ -212,20 +53,105 @@ def _setup_distributed(device_opt: str):
     return torch.device(device_opt), 0, 1
 
 
-def _truncate_log(csv_path, last_iteration: int) -> None:
-    with open(csv_path) as f:
-        lines = f.readlines()
-    keep = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= last_iteration]
-    with io.atomic_target(csv_path) as tmp:
-        tmp.write_text("".join(keep))
+def _seed_everything(seed: int) -> None:
+    import numpy as np
+    import torch
+
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
 
 
+def _make_loader(ds, tc, world: int, data_root):
+    """(loader, sampler): shuffled full batches; one process's share of the set under DDP."""
+    import torch
+
+    if world > 1:
+        sampler = torch.utils.data.distributed.DistributedSampler(ds, shuffle=True, seed=tc.seed)
+    else:
+        sampler = torch.utils.data.RandomSampler(ds, replacement=len(ds) < tc.batch_size,
+                                                 num_samples=max(len(ds), tc.batch_size),
+                                                 generator=torch.Generator().manual_seed(tc.seed))
+    loader = torch.utils.data.DataLoader(ds, batch_size=tc.batch_size, sampler=sampler, drop_last=True,
+                                         num_workers=ds.cfg.num_workers, persistent_workers=False)
+    if len(loader) == 0:  # DistributedSampler splits the set: each process needs one full batch
+        raise InputError(data_root, f"{len(ds)} instances are fewer than {world} process(es) x batch "
+                                    f"{tc.batch_size}; lower train.batch_size")
+    return loader, sampler
+
+
+def _batches(loader, sampler):
+    """Batches forever, epoch after epoch (reshuffled)."""
+    epoch = 0
+    while True:
+        if hasattr(sampler, "set_epoch"):
+            sampler.set_epoch(epoch)
+        yield from loader
+        epoch += 1
+
+
+@dataclass
+class _Run:
+    """What the training loop works on."""
+    cfg: Config
+    device: object
+    rank: int
+    obj_ids: list
+    loader: object
+    sampler: object
+    model: object              # the bare module (checkpoints)
+    net: object                # the module stepped: model, or its DistributedDataParallel wrapper
+    optim: object
+    sched: object
+    ctx: object                # losses.PoseLossContext
+    ckpt_path: Path
+
+
+def _build(data_root, obj_specs, cfg: Config, device, rank: int, world: int, ckpt_path: Path) -> _Run:
+    import torch
+
+    from matting_render.bop import resolve_obj_ids
+
+    from .data import BOPMatteDataset
+    from .losses import PoseLossContext
+    from .model import ReFlow6D
+    from .ranger import Ranger
+
+    tc = cfg.train
+    obj_ids = resolve_obj_ids(data_root, obj_specs)
+    ds = BOPMatteDataset(data_root, obj_ids, cfg.data, n_regions=cfg.model.n_regions)
+    loader, sampler = _make_loader(ds, tc, world, data_root)
+    model = ReFlow6D(cfg.model, cfg.data.input_res).to(device, memory_format=torch.channels_last)
+    ctx = PoseLossContext([ds.models[o] for o in obj_ids], cfg.loss.sym_step_deg, device)
+    optim = Ranger(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        optim, lambda it: lr_factor(it, tc.iterations, tc.warmup_iters, tc.warmup_factor, tc.anneal_point))
+    return _Run(cfg, device, rank, obj_ids, loader, sampler, model, model, optim, sched, ctx, ckpt_path)
+
+
+def _wrap_distributed(run: _Run, world: int) -> None:
+    if world > 1:
+        import torch
+
+        ids = [run.device.index] if run.device.type == "cuda" else None
+        run.net = torch.nn.parallel.DistributedDataParallel(run.model, device_ids=ids)
+
+
+def _write_run_config(out_dir: Path, cfg: Config) -> None:
+    import yaml
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with io.atomic_target(out_dir / "config.yaml") as tmp:
+        tmp.write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+
+
+# ------------------------------------------------------------------------------------------------ checkpoints
 def save_checkpoint(path, model, cfg: Config, obj_ids, iteration, optimizer=None, scheduler=None) -> None:
     import torch
 
     from .data import T_UNIT
 
-    state = {"format": "reflow6d/1", "config": dataclasses.asdict(cfg), "obj_ids": list(obj_ids),
+    state = {"format": "reflow6d/1", "config": cfg.to_dict(), "obj_ids": list(obj_ids),
              "state_dict": model.state_dict(), "iteration": int(iteration), "t_unit": T_UNIT}
     if optimizer is not None:
         state["optimizer"] = optimizer.state_dict()
@@ -234,129 +160,145 @@ def save_checkpoint(path, model, cfg: Config, obj_ids, iteration, optimizer=None
         torch.save(state, tmp)
 
 
+def _resume(run: _Run, csv_path: Path) -> int:
+    """Model, optimiser and schedule from run.ckpt_path; log rows after it dropped. Returns its iteration."""
+    import torch
+
+    st = torch.load(run.ckpt_path, map_location=run.device, weights_only=True)
+    run.model.load_state_dict(st["state_dict"])
+    if "optimizer" in st:
+        run.optim.load_state_dict(st["optimizer"])
+        run.sched.load_state_dict(st["scheduler"])
+    start = int(st["iteration"])
+    if run.rank == 0 and csv_path.is_file():  # drop rows logged after the checkpoint (a killed run's tail)
+        _truncate_log(csv_path, start)
+    return start
+
+
+# ------------------------------------------------------------------------------------------------ logging
+def _truncate_log(csv_path, last_iteration: int) -> None:
+    with open(csv_path) as f:
+        lines = f.readlines()
+    keep = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= last_iteration]
+    with io.atomic_target(csv_path) as tmp:
+        tmp.write_text("".join(keep))
+
+
+class CsvLog:
+    """log.csv, opened on the first row: appended to when `append` and it exists (resume), else a new file."""
+
+    def __init__(self, path, append: bool):
+        self.path, self.append = Path(path), append
+        self._fh = self._writer = None
+
+    def write(self, row: dict) -> None:
+        if self._writer is None:
+            new = not self.append or not self.path.is_file()
+            self._fh = open(self.path, "w" if new else "a", newline="")  # closed by close()
+            self._writer = csv.DictWriter(self._fh, fieldnames=list(row), extrasaction="ignore", restval="")
+            if new:
+                self._writer.writeheader()
+        self._writer.writerow(row)
+        self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+        self._fh = self._writer = None
+
+    def __enter__(self) -> CsvLog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _log_row(run: _Run, done: int, out: dict, batch: dict, terms: dict, t0: float) -> dict:
+    from .data import T_UNIT
+    from .geometry import allo_to_ego
+    from .losses import rotation_errors_deg
+
+    R_pred = allo_to_ego(out["R_allo"].detach(), batch["t"] / T_UNIT)
+    row = {"iteration": done, "lr": run.sched.get_last_lr()[0], "time_s": round(time.time() - t0, 3)}
+    row.update({k: float(v.detach()) for k, v in terms.items()})
+    row["rot_err_deg"] = float(rotation_errors_deg(R_pred, batch["R"], batch["obj_index"], run.ctx).mean())
+    return row
+
+
+# ------------------------------------------------------------------------------------------------ training
+def _step(run: _Run, batch: dict) -> tuple[dict, dict]:
+    """One optimiser step on `batch` (already on the device): (network outputs, loss terms)."""
+    import torch
+
+    from .data import T_UNIT
+    from .losses import compute_losses
+
+    out = run.net(batch["img"].contiguous(memory_format=torch.channels_last), batch["coord"])
+    terms = compute_losses(out, batch, run.cfg.loss, run.ctx, T_UNIT)
+    run.optim.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    run.optim.step()
+    run.sched.step()
+    return out, terms
+
+
+def _loop(run: _Run, start: int, log: CsvLog, progress: bool) -> dict:
+    """Iterations start .. train.iterations: log every log_every (rank 0), checkpoint every ckpt_every.
+    Returns the last row logged ({} if none)."""
+    from tqdm import tqdm
+
+    tc, last, t0 = run.cfg.train, {}, time.time()
+    total = tc.iterations
+    run.net.train()
+    with tqdm(total=total, initial=start, desc="train", disable=not progress or run.rank != 0,
+              dynamic_ncols=True) as bar:
+        for it, batch in zip(range(start, total), _batches(run.loader, run.sampler)):
+            batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
+            out, terms = _step(run, batch)
+            bar.update(1)
+            done = it + 1
+            if run.rank == 0 and (done % tc.log_every == 0 or done == total):
+                last = _log_row(run, done, out, batch, terms, t0)
+                log.write(last)
+                bar.set_postfix(loss=f"{last['total']:.3f}", rot=f"{last['rot_err_deg']:.1f}")
+            if run.rank == 0 and done % tc.ckpt_every == 0 and done < total:
+                save_checkpoint(run.ckpt_path, run.model, run.cfg, run.obj_ids, done, run.optim, run.sched)
+    return last
+
+
 def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, progress: bool = True) -> dict:
     """Train on DATASET/<cfg.data.split>; writes out_dir/{last.pt, log.csv, curves.png, config.yaml}.
     Returns {"iteration", "checkpoint", "last": last logged row}."""
-    import torch
-    from tqdm import tqdm
-
-    from .data import T_UNIT, BOPMatteDataset, resolve_obj_ids
-    from .losses import PoseLossContext, compute_losses, rotation_errors_deg
-    from .model import ReFlow6D
-    from .ranger import Ranger
+    from .plots import plot_training_log
 
     out_dir = Path(out_dir)
     device, rank, world = _setup_distributed(cfg.train.device)
-    tc = cfg.train
-    torch.manual_seed(tc.seed + rank)
-    np.random.seed(tc.seed + rank)
-    random.seed(tc.seed + rank)
-    obj_ids = resolve_obj_ids(data_root, obj_specs)
-    ds = BOPMatteDataset(data_root, obj_ids, cfg.data)
-    if world > 1:
-        sampler = torch.utils.data.distributed.DistributedSampler(ds, shuffle=True, seed=tc.seed)
-    else:
-        sampler = torch.utils.data.RandomSampler(ds, replacement=len(ds) < tc.batch_size,
-                                                 num_samples=max(len(ds), tc.batch_size),
-                                                 generator=torch.Generator().manual_seed(tc.seed))
-    loader = torch.utils.data.DataLoader(ds, batch_size=tc.batch_size, sampler=sampler, drop_last=True,
-                                         num_workers=cfg.data.num_workers, persistent_workers=False)
-    if len(loader) == 0:  # DistributedSampler splits the set: each process needs one full batch
-        raise InputError(data_root, f"{len(ds)} instances are fewer than {world} process(es) x batch "
-                                    f"{tc.batch_size}; lower train.batch_size")
-    model = ReFlow6D(cfg.model, cfg.data.input_res).to(device, memory_format=torch.channels_last)
-    ctx = PoseLossContext([ds.models[o] for o in obj_ids], cfg.loss.sym_step_deg, device)
-    optim = Ranger(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    total = tc.iterations
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        optim, lambda it: lr_factor(it, total, tc.warmup_iters, tc.warmup_factor, tc.anneal_point))
-    ckpt_path, csv_path = out_dir / "last.pt", out_dir / "log.csv"
-    start = 0
-    if resume and ckpt_path.is_file():
-        st = torch.load(ckpt_path, map_location=device, weights_only=True)
-        model.load_state_dict(st["state_dict"])
-        if "optimizer" in st:
-            optim.load_state_dict(st["optimizer"])
-            sched.load_state_dict(st["scheduler"])
-        start = int(st["iteration"])
-        if rank == 0 and csv_path.is_file():  # drop rows logged after the checkpoint (a killed run's tail)
-            _truncate_log(csv_path, start)
-    net = model
-    if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
-                                                        else None)
+    _seed_everything(cfg.train.seed + rank)
+    run = _build(data_root, obj_specs, cfg, device, rank, world, out_dir / "last.pt")
+    csv_path = out_dir / "log.csv"
+    start = _resume(run, csv_path) if resume and run.ckpt_path.is_file() else 0
+    _wrap_distributed(run, world)
     if rank == 0:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        import yaml
-
-        with io.atomic_target(out_dir / "config.yaml") as tmp:
-            tmp.write_text(yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
-    map_res = cfg.data.input_res // 4
-
-    def batches():
-        epoch = 0
-        while True:
-            if hasattr(sampler, "set_epoch"):
-                sampler.set_epoch(epoch)
-            yield from loader
-            epoch += 1
-
-    writer, fh, last = None, None, {}
-    t0 = time.time()
-    bar = tqdm(total=total, initial=start, desc="train", disable=not progress or rank != 0, dynamic_ncols=True)
-    it = start
-    try:
-        for it, batch in zip(range(start, total), batches()):
-            net.train()
-            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            out = net(batch["img"].contiguous(memory_format=torch.channels_last), batch["coord"])
-            terms = compute_losses(out, batch, cfg.loss, ctx, T_UNIT)
-            optim.zero_grad(set_to_none=True)
-            terms["total"].backward()
-            optim.step()
-            sched.step()
-            bar.update(1)
-            done = it + 1
-            if rank == 0 and (done % tc.log_every == 0 or done == total):
-                from .geometry import allo_to_ego
-
-                R_pred = allo_to_ego(out["R_allo"].detach(), batch["t"] / T_UNIT)
-                row = {"iteration": done, "lr": sched.get_last_lr()[0], "time_s": round(time.time() - t0, 3)}
-                row.update({k: float(v.detach()) for k, v in terms.items()})
-                row["rot_err_deg"] = float(rotation_errors_deg(R_pred, batch["R"], batch["obj_index"], ctx).mean())
-                if writer is None:
-                    new = not csv_path.is_file() or not resume
-                    fh = open(csv_path, "w" if new else "a", newline="")
-                    writer = csv.DictWriter(fh, fieldnames=list(row), extrasaction="ignore", restval="")
-                    if new:
-                        writer.writeheader()
-                writer.writerow(row)
-                fh.flush()
-                last = row
-                bar.set_postfix(loss=f"{row['total']:.3f}", rot=f"{row['rot_err_deg']:.1f}")
-            if rank == 0 and done % tc.ckpt_every == 0 and done < total:
-                save_checkpoint(ckpt_path, model, cfg, obj_ids, done, optim, sched)
-        it = total if total > start else start
-    finally:
-        bar.close()
-        if fh:
-            fh.close()
+        _write_run_config(out_dir, cfg)
+    with CsvLog(csv_path, append=resume) as log:
+        last = _loop(run, start, log, progress)
+    final = max(start, cfg.train.iterations)
     if rank == 0:
-        save_checkpoint(ckpt_path, model, cfg, obj_ids, max(it, start), optim, sched)
+        save_checkpoint(run.ckpt_path, run.model, cfg, run.obj_ids, final, run.optim, run.sched)
         if csv_path.is_file():
-            plot_curves(csv_path, out_dir / "curves.png")
+            plot_training_log(csv_path, out_dir / "curves.png")
     if world > 1:
         import torch.distributed as dist
 
         dist.destroy_process_group()
-    return {"iteration": max(it, start), "checkpoint": str(ckpt_path), "last": last, "map_res": map_res}
+    return {"iteration": final, "checkpoint": str(run.ckpt_path), "last": last}
 
 
 @click.command("train")
 @click.option("--data", "data_root", required=True, type=click.Path(), help="BOP dataset folder with mattes.")
 @click.option("--obj", "objs", multiple=True, help="Object name or id (repeatable); default: every model.")
 @click.option("--config", "config_path", default="configs/reflow6d.yaml", show_default=True, type=click.Path(),
-              help="YAML config (model, data, loss, train sections; unknown keys are an error).")
+              help="YAML config (model, data, loss, train sections, optional base: FILE; docs/CONFIG.md).")
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Run folder (last.pt, log.csv, curves.png).")
 @click.option("--iterations", type=int, default=None, help="Override train.iterations.")
 @click.option("--batch-size", type=int, default=None, help="Override train.batch_size.")
@@ -365,19 +307,17 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
 @click.option("--resume/--no-resume", default=False, help="Continue from OUT/last.pt (model, optimiser, iteration).")
 @click.option("--ablation", multiple=True, type=click.Choice(ABLATIONS),
               help="no_flow, no_rho, no_composite, or geometric (GDR-Net xyz baseline); repeatable.")
-@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override any config value.")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override any config value (parsed as YAML; checked like the file's).")
 def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, device, seed, resume, ablation,
               overrides):
     """Train ReFlow6D on one or several objects of a BOP folder with refractive mattes."""
-    cfg = apply_ablations(load_config(config_path, overrides), ablation)
-    if iterations is not None:
-        cfg.train.iterations = iterations
-    if batch_size is not None:
-        cfg.train.batch_size = batch_size
-    if device is not None:
-        cfg.train.device = device
-    if seed is not None:
-        cfg.train.seed = seed
+    options = {"--iterations": ("train.iterations", iterations), "--batch-size": ("train.batch_size", batch_size),
+               "--device": ("train.device", device), "--seed": ("train.seed", seed)}
+    settings = [(f"{opt} {value}", key, value) for opt, (key, value) in options.items() if value is not None]
+    cfg = apply_ablations(load_config(config_path, overrides, settings), ablation)
+    if ablation:
+        check(cfg, " ".join(f"--ablation {a}" for a in ablation))
     res = train(data_root, list(objs), cfg, out_dir, resume=resume)
     if int(os.environ.get("RANK", "0")) == 0:
         click.echo(f"wrote {res['checkpoint']} (iteration {res['iteration']}), {Path(out_dir) / 'log.csv'}, "

@@ -82,3 +82,20 @@ def test_models_dir_override(tmp_path):
         load_config(p)  # b.ply is not beside the config
     c = load_config(p, models_dir=tmp_path / "m")
     assert c.objects[0].file == str((tmp_path / "m" / "b.ply").resolve())
+
+
+def test_impossible_screen_depth_is_refused_when_read(tmp_path):
+    data = _base()
+    data["scene"].update(distance_mm=[400, 700], screen_depth_mm=400)
+    with pytest.raises(InputError, match="scene.screen_depth_mm: 400.0 mm is not behind the objects") as e:
+        parse_config(data, tmp_path / "x.yaml")
+    assert "\n" not in str(e.value)
+    data["scene"]["screen_depth_mm"] = 900   # behind the farthest centre: possible
+    assert parse_config(data, tmp_path / "x.yaml").scene.screen_depth_mm == 900.0
+
+
+def test_shared_validators_serve_the_dataset_config(tmp_path):
+    data = _base()
+    data["scene"]["min_visible_fraction"] = float("nan")
+    with pytest.raises(InputError, match="scene.min_visible_fraction: expected a finite number"):
+        parse_config(data, tmp_path / "x.yaml")

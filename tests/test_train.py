@@ -15,9 +15,9 @@ from click.testing import CliRunner
 
 from matting_render import io
 from matting_render.errors import InputError
+from matting_render.geometry import rotation_angle_deg as rotation_error_deg
 from reflow6d.cli import main
 from reflow6d.data import load_instances
-from reflow6d.geometry import rotation_error_deg
 from reflow6d.infer import Predictor
 from reflow6d.ranger import Ranger
 from reflow6d.train import apply_ablations, load_config, lr_factor, train
@@ -83,16 +83,20 @@ def test_config_rejects_unknown_keys_and_types(tmp_path):
     assert cfg.train.lr == 1e-4 and cfg.train.batch_size == 8 and cfg.data.input_res == 256
     bad = tmp_path / "bad.yaml"
     bad.write_text("model:\n  backbone: resnet18\n  hed_channels: 12\n")
-    with pytest.raises(InputError, match="unknown config key model.hed_channels"):
+    with pytest.raises(InputError, match="model: unknown key 'hed_channels'"):
         load_config(bad)
     bad.write_text("optim:\n  lr: 1\n")
-    with pytest.raises(InputError, match="unknown config section"):
+    with pytest.raises(InputError, match="unknown key 'optim'"):
         load_config(bad)
-    with pytest.raises(InputError, match="train.batch_size: expected int"):
+    with pytest.raises(InputError, match="train.batch_size: expected an integer"):
         load_config(CONFIG, ["train.batch_size=eight"])
     r = CliRunner().invoke(main, ["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"),
                                   "--config", str(bad)])
-    assert r.exit_code == 2 and "unknown config section" in r.output
+    assert r.exit_code == 2 and "unknown key 'optim'" in r.output
+    assert not (tmp_path / "run").exists()
+    r = CliRunner().invoke(main, ["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"),
+                                  "--config", CONFIG, "--iterations", "-3"])
+    assert r.exit_code == 2 and "--iterations -3: train.iterations: must be >= 0" in r.output
     assert not (tmp_path / "run").exists()
 
 
@@ -123,8 +127,8 @@ def _mean_rotation_error(ckpt, root, obj, n=8):
     pred = Predictor.from_checkpoint(ckpt)
     errs, terrs = [], []
     for ins in load_instances(root, "train_pbr", [obj], 0.1)[:n]:
-        rgb = io.read_image(ins.scene_dir / "rgb" / f"{ins.im_id:06d}.png")
-        r = pred.predict(rgb, ins.K, [tuple(ins.bbox_visib)], [obj])[0]
+        rgb = io.read_image(ins.path("rgb"))
+        r = pred.predict(rgb, ins.K, [tuple(ins.info["bbox_visib"])], [obj])[0]
         assert r["R"].shape == (3, 3) and r["t"].shape == (3,) and r["maps"]["flow"].shape[2] == 2
         errs.append(rotation_error_deg(r["R"], ins.R))
         terrs.append(np.linalg.norm(r["t"] - ins.t))
@@ -156,8 +160,8 @@ def test_overfit_drives_rotation_error_down(overfit_data, tmp_path):
     assert {"config", "obj_ids", "state_dict", "iteration"} <= set(st)
     # several boxes in one call give the same poses as one call per box (eval-mode batching)
     ins = load_instances(root, "train_pbr", [obj], 0.1)[:2]
-    rgb = io.read_image(ins[0].scene_dir / "rgb" / f"{ins[0].im_id:06d}.png")
-    boxes = [tuple(ins[0].bbox_visib), tuple(ins[1].bbox_visib)]
+    rgb = io.read_image(ins[0].path("rgb"))
+    boxes = [tuple(ins[0].info["bbox_visib"]), tuple(ins[1].info["bbox_visib"])]
     both = pred.predict(rgb, ins[0].K, boxes, [obj, obj])
     one = pred.predict(rgb, ins[0].K, boxes[1:], [obj])[0]
     assert len(both) == 2 and np.allclose(both[1]["R"], one["R"], atol=1e-4)
@@ -185,8 +189,8 @@ def test_ablation_switches_change_the_model_and_losses(overfit_data, tmp_path, a
     assert present <= set(res["last"]) and not (absent & set(res["last"]))
     pred = Predictor.from_checkpoint(tmp_path / "run" / "last.pt")
     ins = load_instances(root, "train_pbr", [obj], 0.1)[0]
-    out = pred.predict(io.read_image(ins.scene_dir / "rgb" / f"{ins.im_id:06d}.png"), ins.K,
-                       [tuple(ins.bbox_visib)], [obj])[0]
+    out = pred.predict(io.read_image(ins.path("rgb")), ins.K,
+                       [tuple(ins.info["bbox_visib"])], [obj])[0]
     assert np.isfinite(out["t"]).all() and abs(np.linalg.det(out["R"]) - 1) < 1e-4
     assert out["maps"]["mask"].shape == (16, 16) and out["maps"]["rho"].shape == (16, 16)
 

@@ -1,0 +1,319 @@
+"""Typed, validated ReFlow6D training config (`configs/reflow6d*.yaml`), documented key by key in docs/CONFIG.md.
+
+No torch here (`reflow6d --help` imports this module): model.py, data.py, losses.py and train.py import their
+section dataclasses from it. A config is a mapping of four sections (model, data, loss, train); a missing key takes
+the dataclass default. Every value is checked by FIELDS (type, range, choice), then the cross-field checks of
+`check`; each problem is one `InputError(source, "section.key: problem")`, where source is the YAML file, the
+`--set SECTION.KEY=VALUE` text or the command-line option the value came from. A YAML file may start from another
+one with `base: FILE` (relative to the including file; mappings merge key by key, the including file wins).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from matting_render.errors import InputError
+from matting_render.validation import boolean, check_keys, choice, err, number, read_yaml, section, string
+
+MODES = ("refractive", "geometric")
+RESNETS = ("resnet18", "resnet34")
+ABLATIONS = ("no_flow", "no_rho", "no_composite", "geometric")
+BACKBONE_STRIDE = 32
+
+
+@dataclass
+class ModelConfig:
+    backbone: str = "resnet18"     # resnet18 | resnet34 | timm:<name> (timm must be installed)
+    backbone_ckpt: str = ""        # optional torchvision / timm state-dict file for the backbone
+    head_channels: int = 256
+    mode: str = "refractive"       # refractive | geometric (GDR-Net xyz baseline)
+    use_flow: bool = True          # ablation switches: drop flow / rho from head, losses and Patch-PnP
+    use_rho: bool = True
+    pnp_coord2d: bool = False      # concatenate normalised 2D image coordinates to the Patch-PnP input
+    n_regions: int = 64            # surface regions (farthest-point samples): head classes and training targets
+
+
+@dataclass
+class DataConfig:
+    split: str = "train_pbr"
+    input_res: int = 256          # crop side in network input pixels; maps are input_res / 4
+    pad_scale: float = 1.5
+    dzi_scale: float = 0.25       # training jitter: side *= 1 + dzi_scale U(-1, 1)
+    dzi_shift: float = 0.25       # centre += dzi_shift U(-1, 1) * (w, h)
+    min_visib: float = 0.1        # skip instances below this visible fraction
+    color_jitter: float = 0.5     # probability of a colour jitter
+    bg_replace: float = 0.5       # probability of replacing the background through the GT matte
+    bg_folder: str = ""           # photos for backgrounds; empty = procedural
+    n_model_points: int = 3000
+    cache: bool = False           # keep decoded frames in memory (small datasets, overfitting)
+    num_workers: int = 0
+    augment: bool = True          # False: test-time crops (no jitter, no colour, no background replacement)
+
+
+@dataclass
+class LossConfig:
+    mask: float = 1.0
+    flow: float = 1.0
+    rho: float = 1.0
+    region: float = 1.0
+    xyz: float = 1.0          # geometric baseline only
+    rot: float = 1.0          # symmetry-aware point matching on R
+    centroid: float = 1.0     # L1 on SITE (dx, dy)
+    z: float = 1.0            # L1 on SITE dz
+    composite: float = 1.0
+    no_composite: bool = False  # ablation switch: drop the compositing loss
+    sym_step_deg: float = 10.0  # continuous symmetries sampled this coarsely for the rotation loss
+
+
+@dataclass
+class TrainConfig:
+    iterations: int = 40000
+    batch_size: int = 8            # per process (torchrun: each GPU takes batch_size)
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    warmup_iters: int = 1000
+    warmup_factor: float = 0.001
+    anneal_point: float = 0.72     # flat until this fraction of the iterations, then cosine to 0
+    log_every: int = 10
+    ckpt_every: int = 1000
+    seed: int = 0
+    device: str = "auto"           # auto | cpu | cuda | cuda:N
+
+
+@dataclass
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        """The full nested dict (every key), as written to the run's config.yaml and stored in checkpoints."""
+        return dataclasses.asdict(self)
+
+
+SECTIONS = {"model": ModelConfig, "data": DataConfig, "loss": LossConfig, "train": TrainConfig}
+
+
+# ------------------------------------------------------------------------------------------------ per-key checks
+def _int(lo=None, hi=None):
+    return lambda P, w, v: number(P, w, v, int, lo, hi)
+
+
+def _float(lo=None, hi=None, lo_open=False, hi_open=False):
+    def convert(P, w, v):
+        if isinstance(v, str):  # YAML 1.1 reads 1e-4 (no dot) as a string
+            try:
+                v = float(v)
+            except ValueError:
+                pass
+        return number(P, w, v, float, lo, hi, lo_open, hi_open)
+
+    return convert
+
+
+def _str(nonempty=False):
+    return lambda P, w, v: string(P, w, v, nonempty=nonempty, none_as_empty=not nonempty)
+
+
+def _choice(options):
+    return lambda P, w, v: choice(P, w, v, options)
+
+
+def _bool(P, w, v):
+    return boolean(P, w, v)
+
+
+def _backbone(P, w, v):
+    v = string(P, w, v, nonempty=True)
+    if v not in RESNETS and not (v.startswith("timm:") and len(v) > len("timm:")):
+        raise err(P, w, f"expected {', '.join(RESNETS)} or timm:<name>, got {v!r}")
+    return v
+
+
+def _head_channels(P, w, v):
+    v = number(P, w, v, int, 4)
+    groups = min(32, v // 4)  # the head's GroupNorm (model.conv_gn)
+    if v % groups:
+        raise err(P, w, f"GroupNorm needs it divisible by min(32, {v} // 4) = {groups}, got {v} "
+                        "(use a multiple of 32)")
+    return v
+
+
+def _input_res(P, w, v):
+    v = number(P, w, v, int, BACKBONE_STRIDE)
+    if v % BACKBONE_STRIDE:
+        raise err(P, w, f"must be a multiple of {BACKBONE_STRIDE} (the backbone's stride), got {v}")
+    return v
+
+
+def _device(P, w, v):
+    v = string(P, w, v, nonempty=True)
+    if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", v):
+        raise err(P, w, f"expected auto, cpu, cuda or cuda:N, got {v!r}")
+    return v
+
+
+_PROBABILITY = _float(0.0, 1.0)
+_WEIGHT = _float(0.0)
+# section -> key -> converter(path, "section.key", value); tests check that it covers every dataclass field
+FIELDS = {
+    "model": {"backbone": _backbone, "backbone_ckpt": _str(), "head_channels": _head_channels,
+              "mode": _choice(MODES), "use_flow": _bool, "use_rho": _bool, "pnp_coord2d": _bool,
+              "n_regions": _int(1)},
+    "data": {"split": _str(nonempty=True), "input_res": _input_res, "pad_scale": _float(0.0, lo_open=True),
+             "dzi_scale": _float(0.0, 1.0, hi_open=True), "dzi_shift": _float(0.0), "min_visib": _PROBABILITY,
+             "color_jitter": _PROBABILITY, "bg_replace": _PROBABILITY, "bg_folder": _str(),
+             "n_model_points": _int(1), "cache": _bool, "num_workers": _int(0), "augment": _bool},
+    "loss": {**{k: _WEIGHT for k in ("mask", "flow", "rho", "region", "xyz", "rot", "centroid", "z", "composite")},
+             "no_composite": _bool, "sym_step_deg": _float(0.0, 180.0, lo_open=True)},
+    "train": {"iterations": _int(0), "batch_size": _int(1), "lr": _float(0.0, lo_open=True),
+              "weight_decay": _float(0.0), "warmup_iters": _int(0), "warmup_factor": _float(0.0, 1.0),
+              "anneal_point": _float(0.0, 1.0), "log_every": _int(1), "ckpt_every": _int(1),
+              "seed": _int(0, 2 ** 31 - 1), "device": _device},
+}
+
+
+# ------------------------------------------------------------------------------------------------ cross-field checks
+def active_loss_terms(cfg: Config) -> list[str]:
+    """The loss terms this model can produce (losses.compute_losses), whatever their weights."""
+    terms = ["mask", "region", "rot", "centroid", "z"]
+    if cfg.model.mode == "geometric":
+        return terms + ["xyz"]
+    maps = [k for k, on in (("flow", cfg.model.use_flow), ("rho", cfg.model.use_rho)) if on]
+    return terms + maps + (["composite"] if maps and not cfg.loss.no_composite else [])
+
+
+def check(cfg: Config, path) -> None:
+    """Constraints between keys, each certain to break training: raises InputError naming the key."""
+    if cfg.data.n_model_points < cfg.model.n_regions:
+        raise err(path, "data.n_model_points", f"must be >= model.n_regions ({cfg.model.n_regions}): the region "
+                                               f"centres are drawn from these points, got {cfg.data.n_model_points}")
+    terms = active_loss_terms(cfg)
+    if not any(getattr(cfg.loss, k) > 0 for k in terms):
+        raise err(path, "loss", f"every loss term of this model ({', '.join(terms)}) has weight 0: nothing to train")
+
+
+# ------------------------------------------------------------------------------------------------ reading
+def config_from_dict(d, path="config", cross_checks: bool = True) -> Config:
+    """Nested dict -> Config. Unknown sections or keys, wrong types, values out of range and (with
+    `cross_checks`) inconsistent keys are InputErrors naming `path` and the key."""
+    if d is None:
+        d = {}
+    if not isinstance(d, dict):
+        raise InputError(path, "config must be a mapping of sections (model, data, loss, train)")
+    check_keys(path, "", d, Config)
+    if isinstance(d.get("data"), dict) and "n_regions" in d["data"]:   # configs from before it was declared once
+        raise err(path, "data.n_regions", "unknown key: set model.n_regions (the data loader uses the model's)")
+    parts = {}
+    for name, cls in SECTIONS.items():
+        convert = {k: functools.partial(fn, path) for k, fn in FIELDS[name].items()}
+        parts[name] = section(path, name, d.get(name), cls, convert)
+    cfg = Config(**parts)
+    if cross_checks:
+        check(cfg, path)
+    return cfg
+
+
+def config_from_checkpoint(d, path) -> Config:
+    """The config stored in a checkpoint (per-key checks only: it was trained already). Checkpoints from before
+    n_regions was declared once also hold data.n_regions: dropped when it equals model.n_regions."""
+    if isinstance(d, dict) and isinstance(d.get("data"), dict) and "n_regions" in d["data"]:
+        data = dict(d["data"])
+        old = data.pop("n_regions")
+        model = d.get("model") if isinstance(d.get("model"), dict) else {}
+        new = model.get("n_regions", ModelConfig.n_regions)
+        if old != new:
+            raise err(path, "data.n_regions", f"{old} differs from model.n_regions {new}")
+        d = dict(d, data=data)
+    return config_from_dict(d, path, cross_checks=False)
+
+
+def read_config_file(path) -> dict:
+    """The mapping of a YAML config with its `base: FILE` chain merged in (FILE relative to the including file;
+    mappings merge key by key and the including file wins; an empty section keeps the base's; cycles refused)."""
+    return _read_chain(Path(path), ())
+
+
+def _read_chain(path: Path, chain: tuple[Path, ...]) -> dict:
+    path = path.resolve()
+    if path in chain:
+        loop = " -> ".join(p.name for p in (*chain, path))
+        raise InputError(chain[-1], f"base: cycle ({loop})")
+    d = read_yaml(path)
+    d = {} if d is None else d
+    if not isinstance(d, dict):
+        raise InputError(path, "config must be a mapping of sections (model, data, loss, train)")
+    if "base" not in d:
+        return d
+    d = dict(d)
+    base = d.pop("base")
+    if not isinstance(base, str) or not base:
+        raise InputError(path, f"base: expected a file name, got {base!r}")
+    base_path = path.parent / base
+    if not base_path.is_file():
+        raise InputError(path, f"base: {base_path} not found")
+    return _merge(_read_chain(base_path, (*chain, path)), d)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(out.get(k), dict) and (isinstance(v, dict) or v is None):
+            out[k] = _merge(out[k], v or {})
+        else:
+            out[k] = v
+    return out
+
+
+def load_config(path, overrides=(), settings=()) -> Config:
+    """YAML file (and its `base:` chain) + `overrides` ('SECTION.KEY=VALUE' texts of --set, values parsed as YAML)
+    + `settings` ((label, 'SECTION.KEY', value) of typed command-line options) -> validated Config. A bad value
+    is an InputError naming its source: the file, `--set SECTION.KEY=VALUE`, or the option's label."""
+    path = Path(path)
+    d = read_config_file(path)
+    cfg = config_from_dict(d, path)
+    for text in overrides:
+        source = f"--set {text}"
+        cfg = _override(d, *_parse_override(text, source), source)
+    for label, key, value in settings:
+        cfg = _override(d, key, value, label)
+    return cfg
+
+
+def _parse_override(text: str, source: str) -> tuple[str, object]:
+    import yaml
+
+    key, sep, raw = text.partition("=")
+    if not sep or "." not in key:
+        raise InputError(source, "expected SECTION.KEY=VALUE")
+    try:
+        return key, yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise InputError(source, f"{key}: value {raw!r} is not valid YAML") from None
+
+
+def _override(d: dict, key: str, value, source: str) -> Config:
+    """Set d[section][key] = value (d was valid before) and validate the result, errors naming `source`."""
+    sec, name = key.split(".", 1)
+    d[sec] = dict(d.get(sec) or {}, **{name: value})
+    return config_from_dict(d, source)
+
+
+def apply_ablations(cfg: Config, ablations) -> Config:
+    """Switch `cfg` (in place) to the ablations named (ABLATIONS); returns it."""
+    for a in ablations:
+        if a == "no_flow":
+            cfg.model.use_flow = False
+        elif a == "no_rho":
+            cfg.model.use_rho = False
+        elif a == "no_composite":
+            cfg.loss.no_composite = True
+        elif a == "geometric":
+            cfg.model.mode = "geometric"
+        else:
+            raise InputError(a, f"unknown ablation (known: {', '.join(ABLATIONS)})")
+    return cfg
