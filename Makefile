@@ -10,7 +10,7 @@ OBJ     ?=
 RUN     ?= runs/$(DATASET)
 APT_LIBS := libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libsm6 libgl1 libxxf86vm1 libegl1 libglib2.0-0
 
-.PHONY: setup test demo render train eval crosscheck bench clean
+.PHONY: setup test lint test-fast demo render train eval crosscheck bench clean
 
 setup: $(STAMP)
 
@@ -22,8 +22,19 @@ $(STAMP): requirements.txt pyproject.toml scripts/setup_system.sh
 	$(PY) -c "import bpy, mitsuba, torch, cv2, OpenEXR, trimesh; print('setup ok: bpy', bpy.app.version_string, 'torch', torch.__version__)"
 	touch $(STAMP)
 
-test: setup
+LIBRARY := matting_render reflow6d blender_scripts
+
+test: setup lint
 	$(PY) -m pytest -q tests
+
+# ruff: mistakes and dead code; pylint's similarity check: no concept written twice (5+ repeated lines)
+lint: setup
+	$(PY) -m ruff check $(LIBRARY) tests bench
+	$(PY) -m pylint --disable=all --enable=duplicate-code --min-similarity-lines=5 --score=n $(LIBRARY)
+
+# the quick loop while editing: no real Blender or Mitsuba renders
+test-fast: setup
+	$(PY) -m pytest -q -m "not blender and not mitsuba" tests
 
 demo: setup
 	$(PY) -m reflow6d.demo --out demo_out --report demo_report

@@ -21,7 +21,7 @@ def decode_fixed_threshold(man: dict, frames: dict[str, np.ndarray], mask: np.nd
     bit_img = {}
     for fr in man["frames"]:
         img = frames[fr["file"]] @ LUMA
-        for axis, bit, inv in fr["patterns"]:
+        for axis, bit, _inverse in fr["patterns"]:
             bit_img[(axis, int(bit))] = (img / max(float(img.max()), 1e-12)) > threshold
     codes = {}
     for axis, bits in (("x", cs.bits_x), ("y", cs.bits_y)):

@@ -31,7 +31,7 @@ class Matte:
     screen: ScreenMap | None = None   # the object-free screen map a photo was decoded with
 
     @classmethod
-    def empty(cls, width: int, height: int) -> "Matte":
+    def empty(cls, width: int, height: int) -> Matte:
         return cls(np.zeros((height, width, 2), np.float32), np.ones((height, width), bool),
                    np.ones((height, width), np.float32), np.zeros((height, width), bool))
 

@@ -61,7 +61,7 @@ class CodeSpace:
         return dict(asdict(self), cols=self.cols, rows=self.rows, bits_x=self.bits_x, bits_y=self.bits_y)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CodeSpace":
+    def from_dict(cls, d: dict) -> CodeSpace:
         return cls(int(d["width"]), int(d["height"]), int(d.get("subpixel", 1)), int(d.get("margin", 0)),
                    d.get("kind", "gray"))
 

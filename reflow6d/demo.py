@@ -41,13 +41,13 @@ def matte_showcase(out: Path) -> list[dict]:
     import trimesh
 
     from matting_render.analytic import sphere_refraction
+    from matting_render.backgrounds import procedural_background_srgb, srgb_to_linear
     from matting_render.composite import composite
     from matting_render.decode import decode_folder, write_matte
     from matting_render.flowviz import wheel_legend
     from matting_render.io import write_png
     from matting_render.models import centre, procedural
     from matting_render.render import MatteView, render_calibration
-    from reflow6d.backgrounds import procedural_background
 
     W, H = 320, 240
     K = [[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]]
@@ -62,7 +62,7 @@ def matte_showcase(out: Path) -> list[dict]:
                        screen_depth=700.0, rho_samples=32)]
     info = render_calibration(views)
     write_png(out / "wheel.png", wheel_legend(96))
-    background = procedural_background(H, W, np.random.default_rng(3))
+    background = srgb_to_linear(procedural_background_srgb(W, H, np.random.default_rng(3)))
     rows = []
     for name, view, inf in zip(("sphere", "bottle"), views, info):
         matte = decode_folder(view.out_dir)
@@ -163,7 +163,8 @@ def main(out, report, iterations, views):
     xc = report / "crosscheck.json"
     # Totally reflected rays are invalid in the matte (CONVENTIONS), so Mitsuba stops them too (--tir stop).
     ctx["timings"]["crosscheck"] = run("crosscheck", mr + ["crosscheck", str(data), "--report", str(xc),
-                                                           "--tir", "stop", "--views", "3", "--rho-spp", "4096", "--scope", "overall"],
+                                                           "--tir", "stop", "--views", "3", "--rho-spp", "4096",
+                                                           "--scope", "overall"],
                                        log, allow_fail=True)
     if xc.exists():
         ctx["crosscheck"] = crosscheck_table(json.loads(xc.read_text()))
@@ -231,12 +232,12 @@ def validate_table(rep: dict) -> str:
 
 
 def make_background(data: Path, textured: Path, white: Path) -> None:
+    from matting_render.backgrounds import procedural_background_srgb
     from matting_render.io import read_json, write_png
-    from reflow6d.backgrounds import procedural_background
 
     cam = read_json(data / "camera.json")
     h, w = int(cam["height"]), int(cam["width"])
-    bg = procedural_background(h, w, np.random.default_rng(11))
+    bg = procedural_background_srgb(w, h, np.random.default_rng(11))
     write_png(textured, (bg * 255 + 0.5).astype(np.uint8))
     write_png(white, np.full((h, w, 3), 255, np.uint8))
 

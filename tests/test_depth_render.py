@@ -93,4 +93,5 @@ def test_behind_camera_renders_nothing_and_renderer_by_id():
     box = trimesh.creation.box(extents=[20, 20, 20])
     assert not render_depth(box, np.eye(3), [0, 0, -300], K, 64, 64).any()
     ren = DepthRenderer({3: box}, 64, 64)
-    assert np.array_equal(ren.render(3, np.eye(3), [0, 0, 300], K), render_depth(box, np.eye(3), [0, 0, 300], K, 64, 64))
+    expect = render_depth(box, np.eye(3), [0, 0, 300], K, 64, 64)
+    assert np.array_equal(ren.render(3, np.eye(3), [0, 0, 300], K), expect)

@@ -4,9 +4,9 @@ import pytest
 from click.testing import CliRunner
 
 from matting_render.baseline import decode_fixed_threshold
+from matting_render.cli import main
 from matting_render.decode import DecodeOptions, decode, decode_folder
 from matting_render.graycode import CodeSpace, frame_plan, gray_decode, gray_encode, manifest, pattern_1d
-from matting_render.cli import main
 
 
 def synth_frames(cs: CodeSpace, packed: bool, flow=None, roi=None, inverse=True):
@@ -201,6 +201,7 @@ def photo_frames(cs: CodeSpace, H_true, size, shift=None, region=None, gain=1.0)
 
 def write_photo_folder(folder, man, frames):
     import json
+
     from matting_render.io import write_png
     folder.mkdir(parents=True)
     for name, img in frames.items():

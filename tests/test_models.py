@@ -1,5 +1,6 @@
 """Models: stand-ins are closed, plausible and centred; CAD files are scaled to mm; open meshes are refused."""
-import dataclasses
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,7 +10,6 @@ import yaml
 from matting_render import models
 from matting_render.config import load_config, parse_config
 from matting_render.errors import InputError
-from pathlib import Path
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
