@@ -88,6 +88,10 @@ def read_camera(root) -> dict:
     return io.read_json(p) if p.is_file() else {}
 
 
+def write_camera(root, camera: dict) -> None:
+    io.write_json(Path(root) / "camera.json", camera)
+
+
 def camera_json(width: int, height: int, fx: float, fy: float, cx: float, cy: float,
                 depth_scale: float = DEPTH_SCALE) -> dict:
     return {"cx": cx, "cy": cy, "depth_scale": depth_scale, "fx": fx, "fy": fy, "height": height, "width": width}
@@ -99,6 +103,42 @@ def write_scene_jsons(scene_dir, records: dict[int, dict]) -> None:
     keys = sorted(records)
     for name in SCENE_JSONS:
         io.write_json(Path(scene_dir) / f"{name}.json", {str(i): records[i][name] for i in keys})
+
+
+# ----------------------------------------------------------------------------------------------- targets
+TARGETS_FILE = "test_targets_bop19.json"
+TARGET_MIN_VISIB = 0.1     # BOP19: a GT instance is a target when at least this visible
+
+
+def derive_targets(scene_id: int, gt: dict, gt_info: dict, min_visib: float = TARGET_MIN_VISIB) -> list[dict]:
+    """BOP19 targets of one scene as BOP derives them: per image and object, the instances with visib_fract >=
+    min_visib (1 when scene_gt_info has no entry). Keys sorted as BOP writes them."""
+    out = []
+    for im_id in sorted(gt):
+        infos = gt_info.get(im_id, [])
+        ids = [g["obj_id"] for k, g in enumerate(gt[im_id])
+               if (infos[k].get("visib_fract", 1.0) if k < len(infos) else 1.0) >= min_visib]
+        out += [{"im_id": int(im_id), "inst_count": ids.count(o), "obj_id": int(o), "scene_id": int(scene_id)}
+                for o in sorted(set(ids))]
+    return out
+
+
+def read_targets(root, filename: str = TARGETS_FILE) -> list[dict] | None:
+    """The targets file of the dataset (list of {scene_id, im_id, obj_id, inst_count}), None when absent."""
+    p = Path(root) / filename
+    if not p.is_file():
+        return None
+    data = io.read_json(p)
+    if not isinstance(data, list):
+        raise InputError(p, "expected a list of {scene_id, im_id, obj_id, inst_count}")
+    for i, t in enumerate(data):
+        for key in ("scene_id", "im_id", "obj_id", "inst_count"):
+            require(t, key, p, f"target {i}")
+    return data
+
+
+def write_targets(root, targets: list[dict], filename: str = TARGETS_FILE) -> None:
+    io.write_json(Path(root) / filename, targets)
 
 
 # ----------------------------------------------------------------------------------------------- models

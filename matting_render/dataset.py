@@ -259,25 +259,18 @@ def write_scene_jsons(out, cfg: DatasetConfig) -> dict[str, int]:
 
 
 def _write_scene_jsons(out, cfg: DatasetConfig) -> dict[str, int]:
-    from .io import write_json
-
     counts, targets = {}, []
     for split in cfg.splits:
         recs = read_records(out, split)
         counts[split] = len(recs)
-        d = scene_dir(out, split)
         if not recs:
             continue
-        bop.write_scene_jsons(d, recs)
-        keys = sorted(recs)
+        bop.write_scene_jsons(scene_dir(out, split), recs)
         if split == "test":
-            for i in keys:
-                ids = [g["obj_id"] for g, inf in zip(recs[i]["scene_gt"], recs[i]["scene_gt_info"])
-                       if inf["visib_fract"] >= 0.1]
-                for oid in sorted(set(ids)):
-                    targets.append({"im_id": i, "inst_count": ids.count(oid), "obj_id": oid, "scene_id": SCENE_ID})
+            targets = bop.derive_targets(SCENE_ID, {i: r["scene_gt"] for i, r in recs.items()},
+                                         {i: r["scene_gt_info"] for i, r in recs.items()})
     if "test" in cfg.splits:
-        write_json(Path(out) / "test_targets_bop19.json", targets)
+        bop.write_targets(out, targets)
     return counts
 
 
@@ -329,7 +322,7 @@ def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, 
                                    "(or rerun without --resume to start over)")
     models = mdl.write_models(cfg, out)   # validates every mesh before anything else is written
     write_json(fp_path, fp)
-    write_json(out / "camera.json", camera_json(cfg))
+    bop.write_camera(out, camera_json(cfg))
     _clean_temp_files(out, cfg.splits)
 
     tasks = plan(cfg, shard)

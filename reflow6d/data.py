@@ -60,7 +60,8 @@ def farthest_point_sampling(pts: np.ndarray, n: int, start: np.ndarray) -> np.nd
     return pts[idx]
 
 
-def load_models(root, obj_ids, n_points: int, n_regions: int, seed: int = 0) -> dict[int, ObjectModel]:
+def object_models(root, obj_ids, n_points: int, n_regions: int, seed: int = 0) -> dict[int, ObjectModel]:
+    """Surface samples and region centres (farthest-point sampling) of each object, for targets and losses."""
     import trimesh
 
     info = bop.read_models_info(root)
@@ -152,7 +153,7 @@ class BOPMatteDataset(torch.utils.data.Dataset):
         self.root, self.cfg = Path(root), cfg
         self.obj_ids = list(obj_ids)
         self.instances = load_instances(self.root, cfg.split, self.obj_ids, cfg.min_visib)
-        self.models = load_models(self.root, self.obj_ids, cfg.n_model_points, n_regions)
+        self.models = object_models(self.root, self.obj_ids, cfg.n_model_points, n_regions)
         self.backgrounds = BackgroundSource(cfg.bg_folder or None)
         self.need_xyz = need_xyz
         self._cache: dict[int, dict] = {}

@@ -143,65 +143,78 @@ def main(out, report, iterations, views):
     if report.exists():
         shutil.rmtree(report)
     report.mkdir(parents=True)
-    log = out / "demo.log"
-    py = sys.executable
-    mr, r6 = [py, "-m", "matting_render.cli"], [py, "-m", "reflow6d.cli"]
-    data, run_dir = out / "data", out / "run"
-    ctx: dict = {"timings": {}, "data": str(data)}
-
+    demo = Demo(out, report, out / "demo.log")
     click.echo("== Gray-code mattes of a sphere and a bottle")
     t0 = time.perf_counter()
-    ctx["showcase"] = matte_showcase(report / "matte")
-    ctx["timings"]["mattes"] = time.perf_counter() - t0
+    demo.ctx["showcase"] = matte_showcase(report / "matte")
+    demo.ctx["timings"]["mattes"] = time.perf_counter() - t0
+    demo.render_dataset(views)
+    demo.check_mattes()
+    demo.learn(iterations)
+    path = write_report(report, demo.ctx)
+    click.echo(f"\nreport: {path.resolve()}  (log: {demo.log.resolve()})")
 
-    ctx["timings"]["render"] = run("render", mr + ["render", "--config", "configs/demo.yaml", "--out", str(data),
-                                                   "--resume"] + (["--views", str(views)] if views else []), log)
-    ctx["n_images"] = sum(len(json.loads(p.read_text())) for p in data.glob("*/*/scene_gt.json"))
-    ctx["sheet"] = report / "contact_sheet.png"
-    ctx["timings"]["viz"] = run("viz", mr + ["viz", str(data), "--out", str(ctx["sheet"])], log)
 
-    xc = report / "crosscheck.json"
-    # Totally reflected rays are invalid in the matte (CONVENTIONS), so Mitsuba stops them too (--tir stop).
-    ctx["timings"]["crosscheck"] = run("crosscheck", mr + ["crosscheck", str(data), "--report", str(xc),
-                                                           "--tir", "stop", "--views", "3", "--rho-spp", "4096",
-                                                           "--scope", "overall"],
-                                       log, allow_fail=True)
-    if xc.exists():
-        ctx["crosscheck"] = crosscheck_table(json.loads(xc.read_text()))
+class Demo:
+    """The demo's steps, each a real command (subprocess), filling `ctx` for the report."""
 
-    # Validation on a white screen (mask and rho only) and on a textured image (the single-flow model's limit).
-    bg = report / "matte" / "background_full.png"
-    white = report / "matte" / "white_full.png"
-    make_background(data, bg, white)
-    ctx["validate"] = []
-    t0 = time.perf_counter()
-    for name, img in (("white screen", white), ("textured image", bg)):
-        val = report / f"validate_{'white' if img == white else 'textured'}.json"
-        run(f"validate ({name})", mr + ["validate", str(data), "--background", str(img), "--report", str(val),
-                                        "--max-instances", "8"], log, allow_fail=True)
-        if val.exists():
-            ctx["validate"].append((name, img, json.loads(val.read_text())))
-    ctx["timings"]["validate"] = time.perf_counter() - t0
+    def __init__(self, out: Path, report: Path, log: Path):
+        self.out, self.report, self.log = out, report, log
+        self.mr, self.r6 = [sys.executable, "-m", "matting_render.cli"], [sys.executable, "-m", "reflow6d.cli"]
+        self.data, self.run_dir = out / "data", out / "run"
+        self.ctx: dict = {"timings": {}, "data": str(self.data)}
 
-    ctx["timings"]["train"] = run("train", r6 + ["train", "--data", str(data), "--config",
-                                                 "configs/reflow6d_cpu.yaml", "--out", str(run_dir),
-                                                 "--iterations", str(iterations)], log)
-    ctx["curves"] = run_dir / "curves.png"
-    shutil.copy(ctx["curves"], report / "curves.png")
-    ctx["curves"] = report / "curves.png"
-    ctx["train_note"] = (f"ResNet-18, input 128, head 128 channels, {iterations} iterations on the CPU "
-                         f"({ctx['timings']['train'] / 60:.1f} min). Curves of every loss:")
+    def step(self, name: str, args: list[str], allow_fail: bool = False, timing: str | None = None) -> None:
+        seconds = run(name, args, self.log, allow_fail)
+        if timing:
+            self.ctx["timings"][timing] = seconds
 
-    ev = run_dir / "eval"
-    ctx["timings"]["evaluate"] = run("evaluate", r6 + ["evaluate", "--data", str(data), "--split", "test",
-                                                       "--checkpoint", str(run_dir / "last.pt"), "--out", str(ev)],
-                                     log)
-    if (ev / "metrics.md").exists():
-        ctx["metrics_md"] = (ev / "metrics.md").read_text()
-    shutil.copytree(ev / "overlays", report / "overlays", dirs_exist_ok=True)
-    ctx["overlays"] = sorted((report / "overlays").glob("*.png"))
-    path = write_report(report, ctx)
-    click.echo(f"\nreport: {path.resolve()}  (log: {log.resolve()})")
+    def render_dataset(self, views) -> None:
+        from matting_render import bop
+
+        self.step("render", self.mr + ["render", "--config", "configs/demo.yaml", "--out", str(self.data),
+                                       "--resume"] + (["--views", str(views)] if views else []), timing="render")
+        self.ctx["n_images"] = len({(i.split, i.im_id) for i in bop.instances(self.data)})
+        self.ctx["sheet"] = self.report / "contact_sheet.png"
+        self.step("viz", self.mr + ["viz", str(self.data), "--out", str(self.ctx["sheet"])], timing="viz")
+
+    def check_mattes(self) -> None:
+        """Mitsuba cross-check, then validation on a white screen (mask and rho only) and on a textured image
+        (the single-flow model's limit)."""
+        xc = self.report / "crosscheck.json"
+        # Totally reflected rays are invalid in the matte (CONVENTIONS), so Mitsuba stops them too (--tir stop).
+        self.step("crosscheck", self.mr + ["crosscheck", str(self.data), "--report", str(xc), "--tir", "stop",
+                                           "--views", "3", "--rho-spp", "4096", "--scope", "overall"],
+                  allow_fail=True, timing="crosscheck")
+        if xc.exists():
+            self.ctx["crosscheck"] = crosscheck_table(json.loads(xc.read_text()))
+        bg, white = self.report / "matte" / "background_full.png", self.report / "matte" / "white_full.png"
+        make_background(self.data, bg, white)
+        self.ctx["validate"] = []
+        t0 = time.perf_counter()
+        for name, img in (("white screen", white), ("textured image", bg)):
+            val = self.report / f"validate_{'white' if img == white else 'textured'}.json"
+            self.step(f"validate ({name})", self.mr + ["validate", str(self.data), "--background", str(img),
+                                                       "--report", str(val), "--max-instances", "8"], allow_fail=True)
+            if val.exists():
+                self.ctx["validate"].append((name, img, json.loads(val.read_text())))
+        self.ctx["timings"]["validate"] = time.perf_counter() - t0
+
+    def learn(self, iterations: int) -> None:
+        ctx, run_dir = self.ctx, self.run_dir
+        self.step("train", self.r6 + ["train", "--data", str(self.data), "--config", "configs/reflow6d_cpu.yaml",
+                                      "--out", str(run_dir), "--iterations", str(iterations)], timing="train")
+        shutil.copy(run_dir / "curves.png", self.report / "curves.png")
+        ctx["curves"] = self.report / "curves.png"
+        ctx["train_note"] = (f"ResNet-18, input 128, head 128 channels, {iterations} iterations on the CPU "
+                             f"({ctx['timings']['train'] / 60:.1f} min). Curves of every loss:")
+        ev = run_dir / "eval"
+        self.step("evaluate", self.r6 + ["evaluate", "--data", str(self.data), "--split", "test", "--checkpoint",
+                                         str(run_dir / "last.pt"), "--out", str(ev)], timing="evaluate")
+        if (ev / "metrics.md").exists():
+            ctx["metrics_md"] = (ev / "metrics.md").read_text()
+        shutil.copytree(ev / "overlays", self.report / "overlays", dirs_exist_ok=True)
+        ctx["overlays"] = sorted((self.report / "overlays").glob("*.png"))
 
 
 def crosscheck_table(rep: dict) -> str:
@@ -232,10 +245,11 @@ def validate_table(rep: dict) -> str:
 
 
 def make_background(data: Path, textured: Path, white: Path) -> None:
+    from matting_render import bop
     from matting_render.backgrounds import procedural_background_srgb
-    from matting_render.io import read_json, write_png
+    from matting_render.io import write_png
 
-    cam = read_json(data / "camera.json")
+    cam = bop.read_camera(data)
     h, w = int(cam["height"]), int(cam["width"])
     bg = procedural_background_srgb(w, h, np.random.default_rng(11))
     write_png(textured, (bg * 255 + 0.5).astype(np.uint8))

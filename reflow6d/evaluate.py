@@ -27,35 +27,14 @@ KINDS = ("mssd", "mspd", "ad", "add", "adi", "te")   # the per-GT errors scored 
 # ------------------------------------------------------------------------------------------------- dataset
 
 
-def load_models(dataset_dir, obj_ids=None) -> tuple[dict, dict]:
-    """(models_info {obj_id: dict}, meshes {obj_id: (vertices, faces)}) from DATASET/models/."""
-    info = bop.read_models_info(dataset_dir)
-    meshes = {}
-    for obj_id in sorted(info if obj_ids is None else obj_ids):
-        bop.model_info(info, obj_id, dataset_dir)
-        m = bop.read_model(dataset_dir, obj_id)
-        meshes[obj_id] = (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
-    return info, meshes
-
-
-def load_targets(dataset_dir, split, scenes, targets_filename="test_targets_bop19.json") -> tuple[list, str]:
+def load_targets(dataset_dir, split, scenes, targets_filename=bop.TARGETS_FILE) -> tuple[list, str]:
     """BOP targets [{scene_id, im_id, obj_id, inst_count}]: the targets file for split 'test' when it exists,
     else derived from the GT as BOP derives it (instances with visib_fract >= 0.1). `scenes`: bop.read_split."""
-    p = Path(dataset_dir) / targets_filename
-    if split == "test" and p.is_file():
-        targets = read_json(p)
-        return [t for t in targets if t["scene_id"] in scenes], str(p)
-    targets = []
-    for scene_id, sc in scenes.items():
-        for im_id, gts in sorted(sc.gt.items()):
-            counts = {}
-            for gt_id, gt in enumerate(gts):
-                vf = sc.gt_info.get(im_id, [{}] * len(gts))[gt_id].get("visib_fract", 1.0)
-                if vf >= 0.1:
-                    counts[gt["obj_id"]] = counts.get(gt["obj_id"], 0) + 1
-            targets += [{"scene_id": scene_id, "im_id": im_id, "obj_id": o, "inst_count": c}
-                        for o, c in sorted(counts.items())]
-    return targets, "derived from scene_gt_info (visib_fract >= 0.1)"
+    targets = bop.read_targets(dataset_dir, targets_filename) if split == "test" else None
+    if targets is not None:
+        return [t for t in targets if t["scene_id"] in scenes], str(Path(dataset_dir) / targets_filename)
+    targets = [t for scene_id, sc in scenes.items() for t in bop.derive_targets(scene_id, sc.gt, sc.gt_info)]
+    return targets, f"derived from scene_gt_info (visib_fract >= {bop.TARGET_MIN_VISIB})"
 
 
 def gt_pose(gt: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -138,9 +117,15 @@ def _stats(values) -> dict:
 
 
 def _load_models(dataset_dir, obj_ids, max_sym_disc_step) -> dict[int, _Model]:
-    models_info, meshes = load_models(dataset_dir, obj_ids)
-    return {o: _Model(models_info[o], meshes[o], M.get_symmetry_transformations(models_info[o], max_sym_disc_step),
-                      M.model_keypoints(models_info[o])) for o in obj_ids}
+    """What scoring needs of each target object: models_info entry, mesh arrays, symmetries, keypoints."""
+    infos = bop.read_models_info(dataset_dir)
+    out = {}
+    for o in obj_ids:
+        info, mesh = bop.model_info(infos, o, dataset_dir), bop.read_model(dataset_dir, o)
+        arrays = (np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
+        out[o] = _Model(info, arrays, M.get_symmetry_transformations(info, max_sym_disc_step),
+                        M.model_keypoints(info))
+    return out
 
 
 def _estimates_by_key(estimates) -> dict:
@@ -314,7 +299,7 @@ def _recall_curves(scores: _Scores, have_vsd: bool, vsd_taus) -> dict:
     return curves
 
 
-def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_filename="test_targets_bop19.json",
+def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_filename=bop.TARGETS_FILE,
                        vsd: bool = True, vsd_delta: float = M.VSD_DELTA, vsd_taus=M.VSD_TAUS,
                        max_sym_disc_step: float = M.MAX_SYM_DISC_STEP, visib_gt_min: float = -1.0,
                        progress: bool = True) -> dict:
@@ -526,7 +511,7 @@ def write_reports(result: dict, out_dir, names=None) -> tuple[Path, Path]:
 
 
 def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="reflow6d", device="cpu",
-                        targets_filename="test_targets_bop19.json", vsd=True, n_overlays=20,
+                        targets_filename=bop.TARGETS_FILE, vsd=True, n_overlays=20,
                         progress=True) -> tuple[dict, dict]:
     """Predict with a checkpoint on a split, score it, and write metrics.json, metrics.md, the BOP results CSV
     and overlays under `out`. Returns (metrics, {"metrics_json", "metrics_md", "csv", "overlays": [...]})."""

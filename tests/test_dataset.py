@@ -57,6 +57,7 @@ def jsons(out: Path) -> dict:
     return d
 
 
+@pytest.mark.blender
 def test_bop_json_fields_and_types(dataset):
     cfg, out = dataset
     cam = json.loads((out / "camera.json").read_text())
@@ -93,6 +94,7 @@ def test_bop_json_fields_and_types(dataset):
     assert all(set(t) == {"im_id", "obj_id", "inst_count", "scene_id"} for t in targets)
 
 
+@pytest.mark.blender
 def test_maps_agree_with_gt_info(dataset):
     _, out = dataset
     for split in SPLITS:
@@ -138,6 +140,7 @@ def test_maps_agree_with_gt_info(dataset):
                 assert rfa["valid_px"] == int((valid & m).sum())
 
 
+@pytest.mark.blender
 def test_exrs_open_in_opencv(dataset):
     _, out = dataset
     code = ("import cv2, glob, sys\n"
@@ -152,6 +155,7 @@ def test_exrs_open_in_opencv(dataset):
     assert r.returncode == 0 and r.stdout.startswith("ok 12"), r.stderr
 
 
+@pytest.mark.blender
 def test_dataset_files_are_readable_by_others_as_the_umask_allows(dataset):
     """Atomic writes go through mkstemp (owner-only files); a shared dataset must come out with the usual modes."""
     _, out = dataset
@@ -160,6 +164,7 @@ def test_dataset_files_are_readable_by_others_as_the_umask_allows(dataset):
     assert {p.stat().st_mode & 0o777 for p in out.rglob("*") if p.is_file()} == {0o666 & ~umask}
 
 
+@pytest.mark.blender
 def test_killed_run_resumes_to_identical_dataset(dataset, tmp_path):
     """Kill a second run after its first finished image; --resume completes it; every JSON equals the first run's
     (determinism) and no file is missing, duplicated or left half-written."""
@@ -256,6 +261,7 @@ def test_bad_config_one_line_exit_2(tmp_path, edit, needle):
     assert not list((tmp_path / "o").rglob("*.png"))
 
 
+@pytest.mark.blender
 def test_validate_matte_explains_refraction(dataset, tmp_path):
     """The dataset's matte composited over an image matches Blender's render of the object in front of that image
     (real refraction), inside the object's box. On a white screen only rho and the mask matter: near exact. On a
@@ -277,6 +283,8 @@ def test_validate_matte_explains_refraction(dataset, tmp_path):
     assert min(r["ssim_box"] for r in rows) > 0.8, rows
 
 
+@pytest.mark.blender
+@pytest.mark.mitsuba
 def test_crosscheck_passes_on_the_rendered_dataset(dataset, tmp_path):
     """Mitsuba 3, from the dataset files alone, agrees with the Blender matte (issue targets)."""
     _, out = dataset
@@ -289,6 +297,7 @@ def test_crosscheck_passes_on_the_rendered_dataset(dataset, tmp_path):
     assert o["epe_median"] <= 0.25 and o["epe_p95"] <= 1.0 and o["mask_iou"] >= 0.99 and o["rho_mae"] <= 0.02
 
 
+@pytest.mark.blender
 def test_depth_renderer_matches_blender_depth(dataset):
     """reflow6d's CPU z-buffer (used by VSD) against Blender's first-hit depth of the same poses."""
     import trimesh

@@ -46,6 +46,7 @@ def renders(sphere_ply, tmp_path_factory):
     return {name: (K, root / name, i) for (name, K), i in zip(Ks.items(), info, strict=True)}
 
 
+@pytest.mark.blender
 @pytest.mark.parametrize("name", ["square", "aspect"])
 def test_sphere_matte_matches_exact_refraction(renders, name):
     K, folder, info = renders[name]
@@ -71,6 +72,7 @@ def test_sphere_matte_matches_exact_refraction(renders, name):
     assert np.median(np.abs(rho_err)) <= 0.06, "sample noise only"
 
 
+@pytest.mark.blender
 def test_render_writes_manifest_and_only_the_roi(renders):
     K, folder, info = renders["square"]
     man = json.loads((folder / "manifest.json").read_text())
@@ -94,6 +96,7 @@ def test_missing_mesh_is_a_clear_error(tmp_path):
         render_calibration([view_of(tmp_path / "nope.ply", tmp_path)])
 
 
+@pytest.mark.blender
 def test_bad_mesh_comes_back_from_blender_as_input_error(tmp_path):
     """Found by the script inside Blender: the error record in the result file, not stderr, carries it."""
     bad = tmp_path / "garbage.ply"

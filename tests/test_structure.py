@@ -25,7 +25,8 @@ def test_no_library_function_is_longer_than_80_lines():
 
 
 def test_only_the_bop_module_names_scene_json_files():
-    pattern = re.compile(r"""["'](scene_gt|scene_gt_info|scene_camera|scene_rfa|models_info)\.json["']""")
+    names = "scene_gt|scene_gt_info|scene_camera|scene_rfa|models_info|camera|test_targets_bop19"
+    pattern = re.compile(rf"""["']({names})\.json["']""")
     users = [str(p.relative_to(REPO)) for p in LIBRARY if p.name != "bop.py"
              for node in ast.walk(ast.parse(p.read_text()))
              if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Div) and isinstance(node.right, ast.Constant)

@@ -135,6 +135,8 @@ def _mean_rotation_error(ckpt, root, obj, n=8):
     return float(np.mean(errs)), float(np.mean(terrs)), pred
 
 
+@pytest.mark.blender
+@pytest.mark.slow
 def test_overfit_drives_rotation_error_down(overfit_data, tmp_path):
     """8 rendered instances, 64 px crops, ResNet-18 with a 64-channel head, lr 1e-3, 200 iterations on the CPU."""
     root, obj = overfit_data
@@ -180,6 +182,7 @@ def test_overfit_drives_rotation_error_down(overfit_data, tmp_path):
     ("no_composite", {"flow", "rho"}, {"composite", "xyz"}),
     ("geometric", {"xyz", "region"}, {"flow", "rho", "composite"}),
 ])
+@pytest.mark.blender
 def test_ablation_switches_change_the_model_and_losses(overfit_data, tmp_path, ablation, present, absent):
     root, obj = overfit_data
     cfg = apply_ablations(load_config(CONFIG, ["data.input_res=64", "model.head_channels=32", "train.log_every=1",
@@ -195,6 +198,7 @@ def test_ablation_switches_change_the_model_and_losses(overfit_data, tmp_path, a
     assert out["maps"]["mask"].shape == (16, 16) and out["maps"]["rho"].shape == (16, 16)
 
 
+@pytest.mark.blender
 def test_resume_continues_the_log_without_duplicates(overfit_data, tmp_path):
     root, obj = overfit_data
     cfg = load_config(CONFIG, ["data.input_res=64", "model.head_channels=32", "train.log_every=1",
