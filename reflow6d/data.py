@@ -1,13 +1,16 @@
-"""BOP loader with refractive mattes, Dynamic Zoom-In crops and training targets.
+"""BOP loader with refractive mattes, Dynamic Zoom-In crops, training targets and augmentation.
 
 Crops are one affine map per instance (pixel-centre convention of ../shared/CONVENTIONS.md):
     crop(p) = s * (p - c) + (res - 1) / 2,   s = res / side,
-applied with cv2.warpAffine (images bilinear, masks and maps nearest). A crop scales every length by s, so the flow
-(full-image pixels on disk) becomes s * flow in the crop's pixels; in the targets it is stored in units of the
-output map side (flow_out_px / out_res), which is what the network regresses and what `grid_sample` needs.
+applied with cv2.warpAffine (images bilinear, maps nearest, masks used as alpha antialiased). A crop scales every
+length by s, so the flow (full-image pixels on disk) becomes s * flow in the crop's pixels: the flow targets are in
+pixels of the output map (s = out_res / side), the units `grid_sample` needs in the compositing loss.
+Training crops are centred on the box GDRNPP's BBOX_TYPE names (AMODAL_CLIP by default); docs/FORMATS.md has the
+choices (invalid matte pixels in a new background, soft edges, the colour sequence).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,16 +19,15 @@ import numpy as np
 import torch
 
 from matting_render import bop, io
-from matting_render.backgrounds import BackgroundSource, linear_to_srgb
+from matting_render.backgrounds import BackgroundSource, linear_to_srgb, srgb_to_linear
 from matting_render.composite import composite
 from matting_render.errors import InputError
 
 from . import geometry
 from .config import DataConfig, ModelConfig
+from .model import IMAGENET_MEAN, IMAGENET_STD
 
 T_UNIT = 1000.0  # SITE depth is computed from t in metres (t_mm / T_UNIT): dz is then O(1)
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 
 @dataclass
@@ -40,21 +42,39 @@ class ObjectModel:
 
 # ------------------------------------------------------------------------------------------------ dataset index
 def load_instances(root, split: str, obj_ids, min_visib: float) -> list[bop.Instance]:
-    """Every instance of `obj_ids` in DATASET/split whose visible fraction is at least `min_visib` (and whose
-    visible box is not empty)."""
-    out = [i for i in bop.instances(root, split, obj_ids, min_visib) if i.info.get("bbox_visib", [0, 0, 0])[2] > 0]
+    """Every instance of `obj_ids` in DATASET/split whose visible fraction is above `min_visib` (GDRNPP's
+    FILTER_VISIB_THR: `visib_fract > thr` is kept) and whose visible box is not empty."""
+    out = [i for i in bop.instances(root, split, obj_ids)
+           if i.visib_fract > min_visib and i.info.get("bbox_visib", [0, 0, 0])[2] > 0]
     if not out:
-        raise InputError(Path(root) / split, f"no instances of objects {list(obj_ids)} with visib_fract >= "
+        raise InputError(Path(root) / split, f"no instances of objects {list(obj_ids)} with visib_fract > "
                                              f"{min_visib}")
     return out
 
 
-def farthest_point_sampling(pts: np.ndarray, n: int, start: np.ndarray) -> np.ndarray:
-    """n points of `pts` by farthest-point sampling, seeded at the point nearest `start` (GDR-Net: bbox centre)."""
-    d = np.linalg.norm(pts - start, axis=1)
-    idx = [int(np.argmin(d))]
-    d = np.linalg.norm(pts - pts[idx[0]], axis=1)
-    for _ in range(n - 1):
+def training_box(ins: bop.Instance, bbox_type: str) -> np.ndarray:
+    """The box (x, y, w, h) a training crop is centred on, GDRNPP's MODEL.BBOX_TYPE: `amodal_clip` the amodal
+    `bbox_obj` clipped to the image, `amodal` bbox_obj as it is, `visib` bbox_visib (scene_gt_info.json)."""
+    key = "bbox_visib" if bbox_type == "visib" else "bbox_obj"
+    if key not in ins.info:
+        raise InputError(ins.json_path("scene_gt_info"), f"image {ins.im_id} instance {ins.gt_index}: no {key} "
+                                                         f"(data.bbox_type {bbox_type})")
+    x, y, w, h = (float(v) for v in ins.info[key])
+    if bbox_type == "amodal_clip":   # pixels x..x+w-1 kept inside columns 0..W-1 (rows likewise)
+        x2, y2 = min(x + w, float(ins.width)), min(y + h, float(ins.height))
+        x, y = max(x, 0.0), max(y, 0.0)
+        w, h = max(x2 - x, 0.0), max(y2 - y, 0.0)
+    return np.array([x, y, w, h])
+
+
+def farthest_point_sampling(pts: np.ndarray, n: int, center=None) -> np.ndarray:
+    """n points of `pts`, GDRN's farthest_point_sampling_init_center: the bbox centre (of `pts`, or `center`)
+    seeds the distances but is not returned, so the first sample is the point farthest from it and each next one
+    the point farthest from the centre and every sample so far."""
+    c = (pts.min(0) + pts.max(0)) / 2 if center is None else np.asarray(center, np.float64)
+    d = np.linalg.norm(pts - c, axis=1)
+    idx = []
+    for _ in range(n):
         idx.append(int(np.argmax(d)))
         d = np.minimum(d, np.linalg.norm(pts - pts[idx[-1]], axis=1))
     return pts[idx]
@@ -71,7 +91,7 @@ def object_models(root, obj_ids, n_points: int, n_regions: int, seed: int = 0) -
         pts, _ = trimesh.sample.sample_surface(mesh, n_points, seed=seed)
         pts = np.asarray(pts, np.float64)
         lo, hi = mesh.bounds
-        fps = farthest_point_sampling(pts, n_regions, (lo + hi) / 2)
+        fps = farthest_point_sampling(pts, n_regions, (lo + hi) / 2)   # GDRN: the model's bbox centre
         models[oid] = ObjectModel(oid, pts, fps, bop.model_info(info, oid, root), lo.astype(np.float64),
                                   np.maximum(hi - lo, 1e-6).astype(np.float64))
     return models
@@ -123,14 +143,83 @@ def crop_pixel_to_image(res: int, center, side: float) -> np.ndarray:
     return np.stack(np.meshgrid(u, v), axis=-1)
 
 
-def color_jitter(rgb: np.ndarray, rng) -> np.ndarray:
-    """Brightness, contrast, saturation and a small per-channel gain on sRGB floats in [0, 1]."""
-    x = rgb * rng.uniform(0.7, 1.3)
-    x = (x - x.mean()) * rng.uniform(0.7, 1.3) + x.mean()
-    gray = x.mean(axis=2, keepdims=True)
-    x = gray + (x - gray) * rng.uniform(0.6, 1.4)
-    x = x * rng.uniform(0.92, 1.08, 3).astype(np.float32)
-    return np.clip(x, 0, 1).astype(np.float32)
+def warp_soft(mask: np.ndarray, center, side: float, res: int) -> np.ndarray:
+    """A binary full-image mask -> the fraction of each crop pixel it covers (res x res float32 in [0, 1]): a
+    bilinear warp at k times the crop resolution (k = ceil(side / res): no supersample larger than an image
+    pixel), area-averaged down to res. Antialiased edges whether the crop enlarges or shrinks the image."""
+    k = max(1, int(np.ceil(side / res - 1e-9)))
+    a = warp(np.asarray(mask, np.float32), crop_matrix(center, side, res * k), res * k, nearest=False)
+    if k > 1:
+        a = cv2.resize(a, (res, res), interpolation=cv2.INTER_AREA)
+    return np.clip(a, 0.0, 1.0)
+
+
+def replace_background(rgb: np.ndarray, bg_linear: np.ndarray, flow: np.ndarray, rho: np.ndarray,
+                       alpha: np.ndarray, invalid: np.ndarray) -> np.ndarray:
+    """A new background through the GT matte at crop resolution (TOM-Net eq. 8 with a soft alpha); sRGB in
+    [0, 1] in and out, compositing in linear radiance. `alpha`: coverage of the object's visible mask; `invalid`:
+    coverage of its invalid part (mask & ~valid, <= alpha); flow in crop pixels. A valid object pixel shows
+    rho * B(p + flow). An invalid one sends its ray nowhere on the screen (total internal reflection, a ray that
+    misses the screen): what it shows does not depend on the screen, so it keeps the original image's pixel I:
+        C = (1 - alpha) B + (alpha - invalid) rho B(p + flow) + invalid I."""
+    inv = np.asarray(invalid, np.float32)
+    out = composite(bg_linear, flow, rho, alpha - inv) + inv[..., None] * (srgb_to_linear(rgb) - bg_linear)
+    return linear_to_srgb(out)
+
+
+# GDRNPP's colour sequence (COLOR_AUG_CODE of its convnext configs, imgaug on uint8 images; INPUT.COLOR_AUG_PROB
+# 0.8): each step is Sometimes(p, ...), the steps in a random order. Values are sRGB floats in [0, 1] here.
+ADD_LIMIT = 25 / 255      # Add((-25, 25))
+NOISE_STD = 10 / 255      # AdditiveGaussianNoise(scale=10)
+BLUR_SIGMA = 3.0          # GaussianBlur((0, 3)), px at GDRNPP's 256 px input; scaled with input_res
+
+
+def coarse_dropout(x: torch.Tensor, p: float = 0.2, size: float = 0.05) -> torch.Tensor:
+    """imgaug's CoarseDropout(p, size_percent), which kornia lacks: a mask drawn at `size` of the image's
+    resolution (each cell dropped with probability p, all channels), upsampled nearest, sets pixels to 0."""
+    h, w = x.shape[-2:]
+    keep = (torch.rand(x.shape[0], 1, max(1, round(h * size)), max(1, round(w * size))) >= p).to(x.dtype)
+    return x * torch.nn.functional.interpolate(keep, size=(h, w), mode="nearest")
+
+
+@functools.lru_cache(maxsize=4)
+def color_sequence(res: int) -> tuple:
+    """(probability, op) per step of GDRNPP's sequence for res x res crops; the ops are kornia's (p = 1 inside:
+    the probability is drawn by `color_augment`), where kornia has no equivalent the nearest one it has."""
+    import kornia.augmentation as KA
+
+    sigma = BLUR_SIGMA * res / 256
+    jitter = lambda **kw: KA.ColorJitter(**kw, p=1.0)  # noqa: E731  torchvision / PIL ImageEnhance formulas
+    return (
+        (0.5, coarse_dropout),                                                   # CoarseDropout(p=0.2, 5 %)
+        (0.4, KA.RandomGaussianBlur(2 * int(np.ceil(3 * sigma)) + 1, (1e-3, sigma), p=1.0)),  # GaussianBlur
+        (0.3, KA.RandomSharpness((0.0, 50.0), p=1.0)),                          # pillike.EnhanceSharpness
+        (0.3, jitter(contrast=(0.2, 50.0))),                                    # pillike.EnhanceContrast
+        (0.5, jitter(brightness=(0.1, 6.0))),                                   # pillike.EnhanceBrightness
+        (0.3, jitter(saturation=(0.0, 20.0))),                                  # pillike.EnhanceColor
+        (0.5 * 0.7, KA.RandomBrightness((1 - ADD_LIMIT, 1 + ADD_LIMIT), p=1.0)),  # Add, shared ...
+        (0.5 * 0.3, KA.RandomRGBShift(ADD_LIMIT, ADD_LIMIT, ADD_LIMIT, p=1.0)),   # ... and per_channel=0.3
+        (0.3 * 0.2, KA.RandomInvert(p=1.0)),             # Invert(0.2, per_channel): as many channels on average
+        (0.5, jitter(brightness=(0.6, 1.4))),            # Multiply(per_channel=0.5): kornia has shared only
+        (0.5, jitter(brightness=(0.6, 1.4))),            # Multiply((0.6, 1.4))
+        (0.1, KA.RandomGaussianNoise(std=NOISE_STD, p=1.0)),                   # AdditiveGaussianNoise
+        (0.5, jitter(contrast=(0.5, 2.2))),              # LinearContrast: about the mean, not mid-grey
+        (0.5, jitter(saturation=(0.0, 1.0))),            # Grayscale(alpha=(0, 1))
+    )
+
+
+def color_augment(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """GDRNPP's colour sequence on an sRGB crop (HxWx3 float in [0, 1]), reproducible from `rng` alone: kornia
+    draws from torch's global generator, which is forked, seeded from `rng` and restored around the call."""
+    steps = color_sequence(rgb.shape[0])
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(rng.integers(2 ** 63 - 1)))
+        x = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1), np.float32))[None]
+        for i in torch.randperm(len(steps)).tolist():
+            p, op = steps[i]
+            if float(torch.rand(())) < p:
+                x = op(x).clamp(0.0, 1.0)
+    return x[0].permute(1, 2, 0).numpy().astype(np.float32)
 
 
 def region_labels(xyz: np.ndarray, mask: np.ndarray, fps: np.ndarray) -> np.ndarray:
@@ -147,15 +236,16 @@ def region_labels(xyz: np.ndarray, mask: np.ndarray, fps: np.ndarray) -> np.ndar
 class BOPMatteDataset(torch.utils.data.Dataset):
     """Crops and targets for every instance of `obj_ids` in one split of a BOP folder with mattes."""
 
-    def __init__(self, root, obj_ids, cfg: DataConfig, need_xyz: bool = True,
-                 n_regions: int = ModelConfig.n_regions):
-        """`n_regions`: the model's (model.n_regions), for the region targets."""
+    def __init__(self, root, obj_ids, cfg: DataConfig, n_regions: int = ModelConfig.n_regions,
+                 normalisation=(IMAGENET_MEAN, IMAGENET_STD)):
+        """`n_regions`: the model's (model.n_regions), for the region targets; `normalisation`: the backbone's
+        (mean, std) of an image in [0, 1] (model.input_normalisation)."""
         self.root, self.cfg = Path(root), cfg
+        self.mean, self.std = (np.asarray(v, np.float32) for v in normalisation)
         self.obj_ids = list(obj_ids)
         self.instances = load_instances(self.root, cfg.split, self.obj_ids, cfg.min_visib)
         self.models = object_models(self.root, self.obj_ids, cfg.n_model_points, n_regions)
         self.backgrounds = BackgroundSource(cfg.bg_folder or None)
-        self.need_xyz = need_xyz
         self._cache: dict[int, dict] = {}
         self._rng = None
 
@@ -185,56 +275,73 @@ class BOPMatteDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict:
         cfg, ins = self.cfg, self.instances[i]
         fr, rng = self.load_frame(i), self.rng
-        model = self.models[ins.obj_id]
         H, W = fr["rgb"].shape[:2]
         N = cfg.input_res
         n = N // 4
-        bbox = np.asarray(ins.info["bbox_visib"], np.float64)
+        bbox = training_box(ins, cfg.bbox_type)
         center, side = dzi_crop(bbox, (W, H), cfg.pad_scale, rng if cfg.augment else None,
                                 cfg.dzi_scale, cfg.dzi_shift)
-        M_in, M_out = crop_matrix(center, side, N), crop_matrix(center, side, n)
-
-        rgb = warp(fr["rgb"], M_in, N, nearest=False)
-        bg = self.backgrounds.linear(N, N, rng)
-        if cfg.augment and rng.random() < cfg.bg_replace:
-            m_in = warp(fr["mask"].astype(np.uint8), M_in, N, nearest=True) > 0
-            rho_in = warp(fr["rho"], M_in, N, nearest=True, border=1.0)
-            rgb = linear_to_srgb(composite(bg, crop_flow(fr["flow"], M_in, N), rho_in, m_in))
-        if cfg.augment and rng.random() < cfg.color_jitter:
-            rgb = color_jitter(rgb, rng)
-
-        mask = warp(fr["mask"].astype(np.uint8), M_out, n, nearest=True) > 0
-        valid = (warp(fr["valid"].astype(np.uint8), M_out, n, nearest=True) > 0) & mask
-        flow = crop_flow(fr["flow"], M_out, n) / n
-        rho = warp(fr["rho"], M_out, n, nearest=True, border=1.0)
-        xyz = warp(fr["xyz"].astype(np.float32), M_out, n, nearest=True)
-        has_xyz = mask & (np.abs(xyz).sum(-1) > 0)
-        regions = region_labels(xyz, has_xyz, model.fps)
-        xyz_n = np.where(has_xyz[..., None], (xyz - model.xyz_min) / model.xyz_size, 0.0)
+        rgb, bg = self.input_image(fr, center, side, rng)
+        t = map_targets(fr, self.models[ins.obj_id], center, side, n)
         coord = crop_pixel_to_image(n, center, side) / np.array([W, H])  # normalised image coordinates
-
         box_wh = np.array([max(bbox[2], 1.0), max(bbox[3], 1.0)])
         site = geometry.site_encode(ins.t / T_UNIT, ins.K, center, box_wh, side, n)
-        img = (rgb - IMAGENET_MEAN) / IMAGENET_STD
+        img = (rgb - self.mean) / self.std
         f32 = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
         return {
             "img": f32(img.transpose(2, 0, 1)),
-            "mask": f32(mask[None]), "valid": f32(valid[None]), "flow": f32(flow.transpose(2, 0, 1)),
-            "rho": f32(rho[None]), "xyz": f32(xyz_n.transpose(2, 0, 1)), "xyz_valid": f32(has_xyz[None]),
-            "regions": torch.as_tensor(regions), "coord": f32(coord.transpose(2, 0, 1)),
+            "mask": f32(t["mask"][None]), "valid": f32(t["valid"][None]), "flow": f32(t["flow"].transpose(2, 0, 1)),
+            "rho": f32(t["rho"][None]), "xyz": f32(t["xyz"].transpose(2, 0, 1)), "xyz_valid": f32(t["has_xyz"][None]),
+            "regions": torch.as_tensor(t["regions"]), "coord": f32(coord.transpose(2, 0, 1)),
             "bg": f32(cv2.resize(bg, (n, n), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)),
             "R": f32(ins.R), "t": f32(ins.t), "site": f32(site), "K": f32(ins.K),
             "center": f32(center), "side": torch.tensor(side, dtype=torch.float32), "box_wh": f32(box_wh),
             "obj_index": torch.tensor(self.obj_ids.index(ins.obj_id)), "index": torch.tensor(i),
         }
 
+    def input_image(self, fr: dict, center, side: float, rng) -> tuple[np.ndarray, np.ndarray]:
+        """(sRGB crop N x N x 3, the linear background N x N x 3 drawn for it): with `augment`, a new background
+        through the GT matte (probability bg_replace), then GDRNPP's colour sequence (probability color_jitter).
+        The background is drawn either way: the compositing loss uses it."""
+        cfg, N = self.cfg, self.cfg.input_res
+        M = crop_matrix(center, side, N)
+        rgb = warp(fr["rgb"], M, N, nearest=False)
+        bg = self.backgrounds.linear(N, N, rng)
+        if cfg.augment and rng.random() < cfg.bg_replace:
+            alpha = warp_soft(fr["mask"], center, side, N)
+            invalid = np.minimum(warp_soft(fr["mask"] & ~fr["valid"], center, side, N), alpha)
+            rho = warp(fr["rho"], M, N, nearest=True, border=1.0)
+            rgb = replace_background(rgb, bg, crop_flow(fr["flow"], M, N), rho, alpha, invalid)
+        if cfg.augment and rng.random() < cfg.color_jitter:
+            rgb = color_augment(rgb, rng)
+        return rgb, bg
 
-def crop_for_inference(rgb_u8: np.ndarray, bbox, input_res: int, pad_scale: float):
-    """Test-time crop of an RGB uint8 image: (normalised CHW float32 image, centre, side, box_wh)."""
+
+def map_targets(fr: dict, model: ObjectModel, center, side: float, n: int) -> dict:
+    """The n x n targets of one crop (maps nearest): mask (visible), valid (mask & the matte's valid), flow
+    (output-map pixels: full-image px times s = n / side), rho, xyz (normalised by the model box), has_xyz and
+    the region labels."""
+    M = crop_matrix(center, side, n)
+    mask = warp(fr["mask"].astype(np.uint8), M, n, nearest=True) > 0
+    xyz = warp(fr["xyz"].astype(np.float32), M, n, nearest=True)
+    has_xyz = mask & (np.abs(xyz).sum(-1) > 0)
+    return {
+        "mask": mask, "valid": (warp(fr["valid"].astype(np.uint8), M, n, nearest=True) > 0) & mask,
+        "flow": crop_flow(fr["flow"], M, n), "rho": warp(fr["rho"], M, n, nearest=True, border=1.0),
+        "xyz": np.where(has_xyz[..., None], (xyz - model.xyz_min) / model.xyz_size, 0.0), "has_xyz": has_xyz,
+        "regions": region_labels(xyz, has_xyz, model.fps),
+    }
+
+
+def crop_for_inference(rgb_u8: np.ndarray, bbox, input_res: int, pad_scale: float,
+                       normalisation=(IMAGENET_MEAN, IMAGENET_STD)):
+    """Test-time crop of an RGB uint8 image: (CHW float32 image normalised by the backbone's (mean, std), centre,
+    side, box_wh)."""
+    mean, std = (np.asarray(v, np.float32) for v in normalisation)
     H, W = rgb_u8.shape[:2]
     center, side = dzi_crop(bbox, (W, H), pad_scale)
     img = warp(io.to_unit_float(rgb_u8), crop_matrix(center, side, input_res), input_res, nearest=False)
-    img = ((img - IMAGENET_MEAN) / IMAGENET_STD).transpose(2, 0, 1)
+    img = ((img - mean) / std).transpose(2, 0, 1)
     box_wh = np.array([max(bbox[2], 1.0), max(bbox[3], 1.0)])
     return np.ascontiguousarray(img, np.float32), center, side, box_wh
 
