@@ -52,7 +52,7 @@ def synthetic_batch(B, N):
 def bench_train(cfg: Config, N, batch, iters):
     model = ReFlow6D(cfg.model, N).to(memory_format=torch.channels_last)
     opt = Ranger(model.parameters(), lr=1e-4)
-    ctx = PoseLossContext([_Obj()], cfg.loss.sym_step_deg)
+    ctx = PoseLossContext([_Obj()], cfg.loss.max_sym_disc_step)
     b = synthetic_batch(batch, N)
     times = []
     for i in range(iters + 1):

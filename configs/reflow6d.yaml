@@ -6,11 +6,14 @@
 model:
   backbone: resnet18        # resnet18 | resnet34 | timm:<name> (e.g. timm:convnext_base, needs timm)
   backbone_ckpt: ""         # optional torchvision/timm state-dict file (nothing is downloaded)
+  pretrained: false         # true: ImageNet weights from the local cache (Hugging Face / torch hub); no download
   head_channels: 256
   mode: refractive          # refractive | geometric (GDR-Net xyz-map baseline)
   use_flow: true            # ablation: false = no flow
   use_rho: true             # ablation: false = no rho
-  pnp_coord2d: false        # add normalised 2D image coordinates to the Patch-PnP input
+  class_aware: true         # per-object mask / flow / rho / region (xyz) outputs, as GDRNPP
+  pnp_coord2d: auto         # 2D image coordinates into Patch-PnP; auto: geometric yes (GDRNPP), refractive no
+  pnp_mask: auto            # the mask into Patch-PnP; auto: refractive yes (ReFlow6D), geometric no (GDRNPP)
   n_regions: 64             # surface regions: head classes and the data loader's region targets
 data:
   split: train_pbr
@@ -18,8 +21,9 @@ data:
   pad_scale: 1.5
   dzi_scale: 0.25
   dzi_shift: 0.25
-  min_visib: 0.1
-  color_jitter: 0.5         # probability
+  bbox_type: amodal_clip    # training crops: amodal bbox_obj clipped to the image (GDRNPP); amodal | visib
+  min_visib: 0.3            # GDRNPP FILTER_VISIB_THR: instances with visib_fract <= 0.3 are skipped
+  color_jitter: 0.8         # probability of GDRNPP's colour sequence (kornia ops; docs/FORMATS.md)
   bg_replace: 0.5           # probability of a new background composited through the GT matte
   bg_folder: ""             # folder of photos; empty = procedural backgrounds
   n_model_points: 3000
@@ -37,12 +41,12 @@ loss:
   z: 1.0
   composite: 1.0
   no_composite: false       # ablation
-  sym_step_deg: 10.0
+  max_sym_disc_step: 0.01   # continuous symmetries sampled as GDR-Net (rad)
 train:
   iterations: 40000
   batch_size: 8
-  lr: 1.0e-4
-  weight_decay: 0.0
+  lr: 8.0e-4                # Ranger, as the reference configs (the paper's text says 1e-4)
+  weight_decay: 0.01
   warmup_iters: 1000
   warmup_factor: 0.001
   anneal_point: 0.72

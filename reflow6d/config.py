@@ -26,14 +26,21 @@ BACKBONE_STRIDE = 32
 
 @dataclass
 class ModelConfig:
-    backbone: str = "resnet18"     # resnet18 | resnet34 | timm:<name> (timm must be installed)
-    backbone_ckpt: str = ""        # optional torchvision / timm state-dict file for the backbone
+    backbone: str = "resnet18"     # resnet18 | resnet34 (torch-only) | timm:<name>[.<tag>] (e.g. timm:convnext_base)
+    backbone_ckpt: str = ""        # optional torchvision / timm state-dict file for the backbone (wins over pretrained)
+    pretrained: bool = False       # ImageNet weights from the local cache (timm: Hugging Face hub cache; resnet18/34:
+    #                                torch hub's torchvision file); nothing is downloaded
     head_channels: int = 256
     mode: str = "refractive"       # refractive | geometric (GDR-Net xyz baseline)
     use_flow: bool = True          # ablation switches: drop flow / rho from head, losses and Patch-PnP
     use_rho: bool = True
-    pnp_coord2d: bool = False      # concatenate normalised 2D image coordinates to the Patch-PnP input
+    class_aware: bool = True       # mask / flow / rho / regions / xyz per object (GDRNPP's *_CLASS_AWARE)
+    pnp_coord2d: bool | str = "auto"  # 2D image coordinates into Patch-PnP; auto: geometric yes, refractive no
+    pnp_mask: bool | str = "auto"     # the mask into Patch-PnP; auto: refractive yes (ReFlow6D), geometric no
     n_regions: int = 64            # surface regions (farthest-point samples): head classes and training targets
+
+
+BBOX_TYPES = ("amodal_clip", "amodal", "visib")   # GDRNPP's MODEL.BBOX_TYPE, the box training crops centre on
 
 
 @dataclass
@@ -43,8 +50,9 @@ class DataConfig:
     pad_scale: float = 1.5
     dzi_scale: float = 0.25       # training jitter: side *= 1 + dzi_scale U(-1, 1)
     dzi_shift: float = 0.25       # centre += dzi_shift U(-1, 1) * (w, h)
-    min_visib: float = 0.1        # skip instances below this visible fraction
-    color_jitter: float = 0.5     # probability of a colour jitter
+    bbox_type: str = "amodal_clip"  # training box: amodal bbox_obj clipped to the image | amodal | visib
+    min_visib: float = 0.3        # GDRNPP FILTER_VISIB_THR: instances with visib_fract <= this are skipped
+    color_jitter: float = 0.8     # probability of GDRNPP's colour sequence (COLOR_AUG_PROB)
     bg_replace: float = 0.5       # probability of replacing the background through the GT matte
     bg_folder: str = ""           # photos for backgrounds; empty = procedural
     n_model_points: int = 3000
@@ -65,15 +73,15 @@ class LossConfig:
     z: float = 1.0            # L1 on SITE dz
     composite: float = 1.0
     no_composite: bool = False  # ablation switch: drop the compositing loss
-    sym_step_deg: float = 10.0  # continuous symmetries sampled this coarsely for the rotation loss
+    max_sym_disc_step: float = 0.01  # continuous symmetries sampled as GDR-Net's sym_infos (rad, ~0.6 deg)
 
 
 @dataclass
 class TrainConfig:
     iterations: int = 40000
     batch_size: int = 8            # per process (torchrun: each GPU takes batch_size)
-    lr: float = 1e-4
-    weight_decay: float = 0.0
+    lr: float = 8e-4               # the reference configs' Ranger lr (the paper's text says 1e-4)
+    weight_decay: float = 0.01
     warmup_iters: int = 1000
     warmup_factor: float = 0.001
     anneal_point: float = 0.72     # flat until this fraction of the iterations, then cosine to 0
@@ -157,19 +165,26 @@ def _device(P, w, v):
     return v
 
 
+def _bool_or_auto(P, w, v):
+    if v == "auto" or isinstance(v, bool):
+        return v
+    raise err(P, w, f"expected true, false or auto, got {v!r}")
+
+
 _PROBABILITY = _float(0.0, 1.0)
 _WEIGHT = _float(0.0)
 # section -> key -> converter(path, "section.key", value); tests check that it covers every dataclass field
 FIELDS = {
-    "model": {"backbone": _backbone, "backbone_ckpt": _str(), "head_channels": _head_channels,
-              "mode": _choice(MODES), "use_flow": _bool, "use_rho": _bool, "pnp_coord2d": _bool,
-              "n_regions": _int(1)},
+    "model": {"backbone": _backbone, "backbone_ckpt": _str(), "pretrained": _bool, "head_channels": _head_channels,
+              "mode": _choice(MODES), "use_flow": _bool, "use_rho": _bool, "class_aware": _bool,
+              "pnp_coord2d": _bool_or_auto, "pnp_mask": _bool_or_auto, "n_regions": _int(1)},
     "data": {"split": _str(nonempty=True), "input_res": _input_res, "pad_scale": _float(0.0, lo_open=True),
-             "dzi_scale": _float(0.0, 1.0, hi_open=True), "dzi_shift": _float(0.0), "min_visib": _PROBABILITY,
+             "dzi_scale": _float(0.0, 1.0, hi_open=True), "dzi_shift": _float(0.0),
+             "bbox_type": _choice(BBOX_TYPES), "min_visib": _PROBABILITY,
              "color_jitter": _PROBABILITY, "bg_replace": _PROBABILITY, "bg_folder": _str(),
              "n_model_points": _int(1), "cache": _bool, "num_workers": _int(0), "augment": _bool},
     "loss": {**{k: _WEIGHT for k in ("mask", "flow", "rho", "region", "xyz", "rot", "centroid", "z", "composite")},
-             "no_composite": _bool, "sym_step_deg": _float(0.0, 180.0, lo_open=True)},
+             "no_composite": _bool, "max_sym_disc_step": _float(0.0, 3.15, lo_open=True)},
     "train": {"iterations": _int(0), "batch_size": _int(1), "lr": _float(0.0, lo_open=True),
               "weight_decay": _float(0.0), "warmup_iters": _int(0), "warmup_factor": _float(0.0, 1.0),
               "anneal_point": _float(0.0, 1.0), "log_every": _int(1), "ckpt_every": _int(1),
@@ -184,7 +199,8 @@ def active_loss_terms(cfg: Config) -> list[str]:
     if cfg.model.mode == "geometric":
         return terms + ["xyz"]
     maps = [k for k, on in (("flow", cfg.model.use_flow), ("rho", cfg.model.use_rho)) if on]
-    return terms + maps + (["composite"] if maps and not cfg.loss.no_composite else [])
+    # the composite needs both maps: an ablated map takes every loss that uses it along
+    return terms + maps + (["composite"] if len(maps) == 2 and not cfg.loss.no_composite else [])
 
 
 def check(cfg: Config, path) -> None:
@@ -220,7 +236,10 @@ def config_from_dict(d, path="config", cross_checks: bool = True) -> Config:
 
 def config_from_checkpoint(d, path) -> Config:
     """The config stored in a checkpoint (per-key checks only: it was trained already). Checkpoints from before
-    n_regions was declared once also hold data.n_regions: dropped when it equals model.n_regions."""
+    n_regions was declared once also hold data.n_regions: dropped when it equals model.n_regions; loss keys
+    that training alone reads and that were renamed since (loss.sym_step_deg) are dropped."""
+    if isinstance(d, dict) and isinstance(d.get("loss"), dict) and "sym_step_deg" in d["loss"]:
+        d = dict(d, loss={k: v for k, v in d["loss"].items() if k != "sym_step_deg"})
     if isinstance(d, dict) and isinstance(d.get("data"), dict) and "n_regions" in d["data"]:
         data = dict(d["data"])
         old = data.pop("n_regions")

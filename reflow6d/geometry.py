@@ -10,8 +10,6 @@ import functools
 import numpy as np
 import torch
 
-from matting_render.geometry import rotation_about
-
 
 def _numpy_friendly(fn):
     """Run `fn` on torch tensors; when the first argument is numpy, convert all array args and return numpy."""
@@ -99,19 +97,3 @@ def site_decode(site, K, crop_center, box_wh, crop_side, out_res):
     ones = torch.ones_like(o[..., :1])
     ray = (torch.linalg.inv(K) @ torch.cat([o, ones], dim=-1)[..., None])[..., 0]
     return ray * (z / ray[..., 2])[..., None]
-
-
-def symmetry_rotations(model_info: dict, continuous_step_deg: float = 10.0) -> np.ndarray:
-    """Rotation parts of the BOP symmetry set (identity, discrete, continuous samples, their compositions).
-
-    Private to the losses (the official `get_symmetry_transformations` lives in reflow6d.metrics): the point
-    matching loss needs rotations only, and a coarser continuous step than the metric to stay cheap.
-    """
-    disc = [np.eye(3)]
-    for s in model_info.get("symmetries_discrete", []):
-        disc.append(np.asarray(s, np.float64).reshape(4, 4)[:3, :3])
-    cont = [np.eye(3)]
-    for s in model_info.get("symmetries_continuous", []):
-        n = int(np.ceil(360.0 / continuous_step_deg))
-        cont += [rotation_about(s["axis"], 2 * np.pi * i / n) for i in range(1, n)]
-    return np.stack([c @ d for d in disc for c in cont])

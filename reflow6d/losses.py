@@ -13,8 +13,7 @@ from .config import LossConfig
 
 
 def _masked_l1(pred, gt, m):
-    """Mean |pred - gt| over the pixels where m > 0 (m broadcast over channels)."""
-    m = m.expand_as(pred)
+    """GDRNPP's map loss: sum of |pred - gt| over channels and the pixels where m > 0, over the pixel count."""
     return (torch.abs(pred - gt) * m).sum() / m.sum().clamp_min(1.0)
 
 
@@ -33,30 +32,48 @@ def composite_torch(background, flow, rho, mask):
 
 
 class PoseLossContext:
-    """Per-object constants the rotation loss needs: model points (scaled by the diameter) and symmetries."""
+    """Per-object constants the rotation loss needs: model points in metres (GDRNPP's PyPMLoss) and the rotations
+    of the symmetry set (continuous symmetries sampled as GDR-Net's sym_infos, max_sym_disc_step)."""
 
-    def __init__(self, models: list, sym_step_deg: float, device="cpu"):
-        self.points = torch.stack([torch.as_tensor(m.points / m.info["diameter"], dtype=torch.float32)
+    def __init__(self, models: list, max_sym_disc_step: float, device="cpu"):
+        from .metrics import get_symmetry_transformations
+
+        self.points = torch.stack([torch.as_tensor(m.points / POINTS_UNIT, dtype=torch.float32)
                                    for m in models]).to(device)
-        self.syms = [torch.as_tensor(geometry.symmetry_rotations(m.info, sym_step_deg), dtype=torch.float32)
-                     .to(device) for m in models]
+        self.syms = [torch.as_tensor(np.stack([s["R"] for s in get_symmetry_transformations(m.info,
+                                                                                            max_sym_disc_step)]),
+                                     dtype=torch.float32).to(device) for m in models]
+
+
+POINTS_UNIT = 1000.0      # model points mm -> m in the rotation loss
 
 
 def _point_matching(R_pred, R_gt, obj_index, ctx: PoseLossContext):
-    """Mean L1 distance of model points (in diameters) under R_pred and the symmetric GT closest to R_pred."""
+    """PyPMLoss (L1, rotation only): mean |R_pred X - R_gt S X| over points and coordinates (metres), with the
+    symmetric GT rotation S that fits R_pred best."""
     losses = []
     for b in range(R_pred.shape[0]):
         k = int(obj_index[b])
         pts, syms = ctx.points[k], ctx.syms[k]               # (P,3), (S,3,3)
         pred = pts @ R_pred[b].T                             # (P,3)
         gts = torch.einsum("sij,pj->spi", R_gt[b] @ syms, pts)  # (S,P,3)
-        err = torch.abs(gts - pred[None]).sum(-1).mean(-1)   # (S,)
-        losses.append(err.min())
+        losses.append(torch.abs(gts - pred[None]).mean((-1, -2)).min())
     return torch.stack(losses).mean()
 
 
+def predicted_pose(out: dict, batch: dict, t_unit: float):
+    """Egocentric rotation and translation (mm) from the network's allocentric rot6d and SITE, as at test time
+    (GDRNPP's pose_from_pred_centroid_z: allocentric -> egocentric with the predicted translation)."""
+    map_res = batch["mask"].shape[-1]
+    t = geometry.site_decode(out["site"], batch["K"], batch["center"], batch["box_wh"], batch["side"], map_res)
+    return geometry.allo_to_ego(out["R_allo"], t), t * t_unit
+
+
 def compute_losses(out: dict, batch: dict, cfg: LossConfig, ctx: PoseLossContext, t_unit: float):
-    """Weighted loss terms (dict of scalars; 'total' is their sum). Terms whose weight is 0 are left out."""
+    """Weighted loss terms (dict of scalars; 'total' is their sum). A term is present when its weight is not 0
+    and the model predicts what it needs: an ablated map takes every loss that uses it along (ReFlow6D's table 3).
+    Flow and the composite are judged where the GT matte is valid (mask & valid): elsewhere the GT flow is 0 by
+    convention, not a measurement."""
     terms = {}
     m, valid = batch["mask"], batch["valid"]
 
@@ -78,19 +95,15 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig, ctx: PoseLossContext
         return (ce * has_lab).sum() / has_lab.sum().clamp_min(1)
 
     add("region", cfg.region, region)
-    # rotation: allocentric -> egocentric with the GT translation (only its direction matters); test time uses
-    # the predicted one
-    R_pred = geometry.allo_to_ego(out["R_allo"], batch["t"] / t_unit)
+    R_pred, _ = predicted_pose(out, batch, t_unit)
     add("rot", cfg.rot, lambda: _point_matching(R_pred, batch["R"], batch["obj_index"], ctx))
     add("centroid", cfg.centroid, lambda: torch.abs(out["site"][:, :2] - batch["site"][:, :2]).mean())
     add("z", cfg.z, lambda: torch.abs(out["site"][:, 2] - batch["site"][:, 2]).mean())
-    if not cfg.no_composite and ("flow" in out or "rho" in out):
+    if not cfg.no_composite and "flow" in out and "rho" in out:
         def comp():
-            ones, zeros = torch.ones_like(m), torch.zeros_like(batch["flow"])
-            side = batch["bg"].shape[-1]          # flow is regressed in map-side units
-            c_pred = composite_torch(batch["bg"], out.get("flow", zeros) * side, out.get("rho", ones), out["mask"])
-            c_gt = composite_torch(batch["bg"], batch["flow"] * side, batch["rho"], m)
-            return _masked_l1(c_pred, c_gt, m)
+            c_pred = composite_torch(batch["bg"], out["flow"], out["rho"], out["mask"])
+            c_gt = composite_torch(batch["bg"], batch["flow"], batch["rho"], m)
+            return _masked_l1(c_pred, c_gt, valid)
 
         add("composite", cfg.composite, comp)
     terms["total"] = sum(terms.values()) if terms else torch.zeros((), device=m.device)

@@ -105,6 +105,7 @@ class _Run:
     sched: object
     ctx: object                # losses.PoseLossContext
     ckpt_path: Path
+    objects: dict | None = None   # names and models_info fingerprint stored in checkpoints (save_checkpoint)
 
 
 def _build(data_root, obj_specs, cfg: Config, device, rank: int, world: int, ckpt_path: Path) -> _Run:
@@ -114,15 +115,17 @@ def _build(data_root, obj_specs, cfg: Config, device, rank: int, world: int, ckp
 
     from .data import BOPMatteDataset
     from .losses import PoseLossContext
-    from .model import ReFlow6D
+    from .model import ReFlow6D, input_normalisation
     from .ranger import Ranger
 
     tc = cfg.train
     obj_ids = resolve_obj_ids(data_root, obj_specs)
-    ds = BOPMatteDataset(data_root, obj_ids, cfg.data, n_regions=cfg.model.n_regions)
+    ds = BOPMatteDataset(data_root, obj_ids, cfg.data, n_regions=cfg.model.n_regions,
+                         normalisation=input_normalisation(cfg.model))
     loader, sampler = _make_loader(ds, tc, world, data_root)
-    model = ReFlow6D(cfg.model, cfg.data.input_res).to(device, memory_format=torch.channels_last)
-    ctx = PoseLossContext([ds.models[o] for o in obj_ids], cfg.loss.sym_step_deg, device)
+    model = ReFlow6D(cfg.model, cfg.data.input_res, len(obj_ids), [ds.models[o].xyz_min for o in obj_ids],
+                     [ds.models[o].xyz_size for o in obj_ids]).to(device, memory_format=torch.channels_last)
+    ctx = PoseLossContext([ds.models[o] for o in obj_ids], cfg.loss.max_sym_disc_step, device)
     optim = Ranger(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         optim, lambda it: lr_factor(it, tc.iterations, tc.warmup_iters, tc.warmup_factor, tc.anneal_point))
@@ -146,13 +149,19 @@ def _write_run_config(out_dir: Path, cfg: Config) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ checkpoints
-def save_checkpoint(path, model, cfg: Config, obj_ids, iteration, optimizer=None, scheduler=None) -> None:
+def save_checkpoint(path, model, cfg: Config, obj_ids, iteration, optimizer=None, scheduler=None,
+                    objects: dict | None = None) -> None:
+    """`objects`: reflow6d.infer.checkpoint_objects(dataset root, obj_ids), the object names and models_info
+    fingerprint that `evaluate` / `predict` check a dataset against (None: not stored, the checkpoint cannot be
+    checked)."""
     import torch
 
     from .data import T_UNIT
+    from .infer import OBJECT_FIELDS
 
     state = {"format": "reflow6d/1", "config": cfg.to_dict(), "obj_ids": list(obj_ids),
              "state_dict": model.state_dict(), "iteration": int(iteration), "t_unit": T_UNIT}
+    state.update({k: objects[k] for k in OBJECT_FIELDS if k in (objects or {})})
     if optimizer is not None:
         state["optimizer"] = optimizer.state_dict()
         state["scheduler"] = scheduler.state_dict()
@@ -215,10 +224,9 @@ class CsvLog:
 
 def _log_row(run: _Run, done: int, out: dict, batch: dict, terms: dict, t0: float) -> dict:
     from .data import T_UNIT
-    from .geometry import allo_to_ego
-    from .losses import rotation_errors_deg
+    from .losses import predicted_pose, rotation_errors_deg
 
-    R_pred = allo_to_ego(out["R_allo"].detach(), batch["t"] / T_UNIT)
+    R_pred = predicted_pose({k: v.detach() for k, v in out.items()}, batch, T_UNIT)[0]
     row = {"iteration": done, "lr": run.sched.get_last_lr()[0], "time_s": round(time.time() - t0, 3)}
     row.update({k: float(v.detach()) for k, v in terms.items()})
     row["rot_err_deg"] = float(rotation_errors_deg(R_pred, batch["R"], batch["obj_index"], run.ctx).mean())
@@ -233,7 +241,7 @@ def _step(run: _Run, batch: dict) -> tuple[dict, dict]:
     from .data import T_UNIT
     from .losses import compute_losses
 
-    out = run.net(batch["img"].contiguous(memory_format=torch.channels_last), batch["coord"])
+    out = run.net(batch["img"].contiguous(memory_format=torch.channels_last), batch["coord"], batch["obj_index"])
     terms = compute_losses(out, batch, run.cfg.loss, run.ctx, T_UNIT)
     run.optim.zero_grad(set_to_none=True)
     terms["total"].backward()
@@ -257,24 +265,41 @@ def _loop(run: _Run, start: int, log: CsvLog, progress: bool) -> dict:
             out, terms = _step(run, batch)
             bar.update(1)
             done = it + 1
-            if run.rank == 0 and (done % tc.log_every == 0 or done == total):
+            # the first step is logged too: each term's starting magnitude shows the balance of the losses
+            if run.rank == 0 and (done % tc.log_every == 0 or done == total or done == start + 1):
                 last = _log_row(run, done, out, batch, terms, t0)
                 log.write(last)
                 bar.set_postfix(loss=f"{last['total']:.3f}", rot=f"{last['rot_err_deg']:.1f}")
             if run.rank == 0 and done % tc.ckpt_every == 0 and done < total:
-                save_checkpoint(run.ckpt_path, run.model, run.cfg, run.obj_ids, done, run.optim, run.sched)
+                save_checkpoint(run.ckpt_path, run.model, run.cfg, run.obj_ids, done, run.optim, run.sched,
+                                run.objects)
     return last
+
+
+def loss_balance(csv_path) -> dict[str, tuple[float, float]]:
+    """Each loss term's magnitude at the first and the last logged iteration of log.csv: {term: (first, last)}."""
+    if not Path(csv_path).is_file():
+        return {}
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    skip = {"iteration", "lr", "time_s", "total", "rot_err_deg"}
+    return {k: (float(rows[0][k]), float(rows[-1][k])) for k in rows[0]
+            if k not in skip and rows[0][k] not in ("", None) and rows[-1][k] not in ("", None)}
 
 
 def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, progress: bool = True) -> dict:
     """Train on DATASET/<cfg.data.split>; writes out_dir/{last.pt, log.csv, curves.png, config.yaml}.
     Returns {"iteration", "checkpoint", "last": last logged row}."""
+    from .infer import checkpoint_objects
     from .plots import plot_training_log
 
     out_dir = Path(out_dir)
     device, rank, world = _setup_distributed(cfg.train.device)
     _seed_everything(cfg.train.seed + rank)
     run = _build(data_root, obj_specs, cfg, device, rank, world, out_dir / "last.pt")
+    run.objects = checkpoint_objects(data_root, run.obj_ids)
     csv_path = out_dir / "log.csv"
     start = _resume(run, csv_path) if resume and run.ckpt_path.is_file() else 0
     _wrap_distributed(run, world)
@@ -284,7 +309,7 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
         last = _loop(run, start, log, progress)
     final = max(start, cfg.train.iterations)
     if rank == 0:
-        save_checkpoint(run.ckpt_path, run.model, cfg, run.obj_ids, final, run.optim, run.sched)
+        save_checkpoint(run.ckpt_path, run.model, cfg, run.obj_ids, final, run.optim, run.sched, run.objects)
         if csv_path.is_file():
             plot_training_log(csv_path, out_dir / "curves.png")
     if world > 1:
@@ -309,8 +334,11 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
               help="no_flow, no_rho, no_composite, or geometric (GDR-Net xyz baseline); repeatable.")
 @click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override any config value (parsed as YAML; checked like the file's).")
+@click.option("--per-object", is_flag=True,
+              help="Train one model per object (as the authors' ReFlow6D code does) into OUT/<object name>/; "
+                   "default: one class-aware model for all objects (GDRNPP).")
 def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, device, seed, resume, ablation,
-              overrides):
+              overrides, per_object):
     """Train ReFlow6D on one or several objects of a BOP folder with refractive mattes."""
     options = {"--iterations": ("train.iterations", iterations), "--batch-size": ("train.batch_size", batch_size),
                "--device": ("train.device", device), "--seed": ("train.seed", seed)}
@@ -318,7 +346,17 @@ def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, dev
     cfg = apply_ablations(load_config(config_path, overrides, settings), ablation)
     if ablation:
         check(cfg, " ".join(f"--ablation {a}" for a in ablation))
-    res = train(data_root, list(objs), cfg, out_dir, resume=resume)
-    if int(os.environ.get("RANK", "0")) == 0:
-        click.echo(f"wrote {res['checkpoint']} (iteration {res['iteration']}), {Path(out_dir) / 'log.csv'}, "
-                   f"{Path(out_dir) / 'curves.png'}")
+    runs = [(list(objs), Path(out_dir))]
+    if per_object:
+        from matting_render.bop import object_names, resolve_obj_ids
+
+        names = object_names(data_root)
+        runs = [([str(o)], Path(out_dir) / names.get(o, f"obj_{o:06d}")) for o in resolve_obj_ids(data_root, objs)]
+    for obj_specs, run_dir in runs:
+        res = train(data_root, obj_specs, cfg, run_dir, resume=resume)
+        if int(os.environ.get("RANK", "0")) == 0:
+            balance = loss_balance(run_dir / "log.csv")
+            click.echo("loss terms, first -> last logged iteration: "
+                       + ", ".join(f"{k} {a:.4g} -> {b:.4g}" for k, (a, b) in balance.items()))
+            click.echo(f"wrote {res['checkpoint']} (iteration {res['iteration']}), {run_dir / 'log.csv'}, "
+                       f"{run_dir / 'curves.png'}")

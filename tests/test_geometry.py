@@ -63,13 +63,3 @@ def test_site_round_trip_and_centre_case():
     o = g.project(K[0], t[0])
     s0 = g.site_encode(t[0], K[0], o, box[0], side[0], 64)
     assert np.abs(s0[:2]).max() < 1e-12 and np.isclose(s0[2], t[0, 2] * side[0] / 64)
-
-
-def test_symmetry_rotations_bop_definition():
-    info = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
-            "symmetries_discrete": [np.diag([1.0, -1, -1, 1]).reshape(-1).tolist()]}
-    S = g.symmetry_rotations(info, continuous_step_deg=90.0)
-    assert S.shape == (8, 3, 3)  # (identity + flip) x 4 z-angles
-    assert np.abs(S[0] - np.eye(3)).max() < 1e-12
-    assert np.abs(np.swapaxes(S, 1, 2) @ S - np.eye(3)).max() < 1e-12
-    assert g.symmetry_rotations({}).shape == (1, 3, 3)

@@ -1,7 +1,9 @@
-"""Losses: the compositing loss is differentiable and reaches flow and rho; symmetry-aware point matching."""
+"""Losses: the compositing loss is differentiable, reaches flow and rho and ignores invalid pixels; each ablation
+removes exactly its terms; the rotation loss is GDRNPP's point matching in metres, symmetry-aware."""
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from matting_render.geometry import rotation_about
@@ -24,16 +26,20 @@ def _batch(B=2, n=16, seed=0):
             "xyz": torch.rand(B, 3, n, n, generator=g), "xyz_valid": mask,
             "regions": (mask[:, 0] * 5).long(), "R": torch.eye(3).expand(B, 3, 3),
             "t": torch.tensor([[0.0, 0.0, 500.0]]).expand(B, 3), "site": torch.zeros(B, 3),
-            "obj_index": torch.zeros(B, dtype=torch.long), "coord": torch.zeros(B, 2, n, n)}
+            "obj_index": torch.zeros(B, dtype=torch.long), "coord": torch.zeros(B, 2, n, n),
+            "K": torch.tensor([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]]).expand(B, 3, 3),
+            "center": torch.tensor([[80.0, 60.0]]).expand(B, 2), "box_wh": torch.tensor([[40.0, 40.0]]).expand(B, 2),
+            "side": torch.full((B,), 60.0)}
 
 
 def _ctx():
     pts = np.random.default_rng(0).normal(size=(200, 3)) * 20
-    return PoseLossContext([_Model(pts, {"diameter": 100.0})], 10.0)
+    return PoseLossContext([_Model(pts, {"diameter": 100.0})], 0.01)
 
 
 def _only_composite(no_composite):
-    zero = {f.name: 0.0 for f in dataclasses.fields(LossConfig) if f.type == "float" and f.name != "sym_step_deg"}
+    zero = {f.name: 0.0 for f in dataclasses.fields(LossConfig)
+            if f.type == "float" and f.name != "max_sym_disc_step"}
     zero["composite"] = 1.0
     return dataclasses.replace(LossConfig(), **zero, no_composite=no_composite)
 
@@ -52,6 +58,23 @@ def test_compositing_loss_alone_reaches_flow_rho_and_the_network():
     assert net.head.out.weight.grad.abs().sum() > 0
     # the gradient of the flow is confined to the GT mask (L1 inside the mask)
     assert out["flow"].grad[batch["mask"].expand(-1, 2, -1, -1) == 0].abs().max() == 0
+
+
+def test_compositing_loss_gradient_is_zero_at_invalid_pixels():
+    """Where the GT matte is invalid (total internal reflection: flow 0 by convention), L_comp must not pull the
+    predicted flow anywhere; at valid pixels it must."""
+    torch.manual_seed(1)
+    b = _batch(B=1, n=16)
+    invalid = torch.zeros_like(b["mask"])
+    invalid[..., 6:9, 4:12] = 1.0
+    b["valid"] = b["mask"] * (1 - invalid)
+    flow = (b["flow"] + 0.3 * torch.randn_like(b["flow"])).requires_grad_(True)
+    out = {"mask": b["mask"], "flow": flow, "rho": b["rho"], "regions": torch.zeros(1, 65, 16, 16),
+           "R_allo": torch.eye(3)[None], "site": torch.zeros(1, 3)}
+    compute_losses(out, b, _only_composite(False), _ctx(), 1000.0)["composite"].backward()
+    g = flow.grad.abs().sum(1, keepdim=True)
+    assert (invalid * b["mask"]).sum() > 0 and g[(invalid * b["mask"]) > 0].max() == 0
+    assert (g[b["valid"] > 0] > 0).float().mean() > 0.9
 
 
 def test_no_composite_switch_removes_the_gradient():
@@ -82,11 +105,46 @@ def test_composite_loss_is_zero_for_the_gt_matte_and_drives_flow_toward_it():
 def test_point_matching_is_symmetry_aware():
     pts = np.random.default_rng(1).normal(size=(300, 3)) * 20
     sym_info = {"diameter": 100.0, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
-    ctx_sym = PoseLossContext([_Model(pts, sym_info)], 10.0)
-    ctx_plain = PoseLossContext([_Model(pts, {"diameter": 100.0})], 10.0)
+    ctx_sym = PoseLossContext([_Model(pts, sym_info)], 0.01)
+    ctx_plain = PoseLossContext([_Model(pts, {"diameter": 100.0})], 0.01)
     R_gt = torch.eye(3)[None]
-    R_pred = torch.tensor(rotation_about([0, 0, 1], np.radians(30)), dtype=torch.float32)[None]
     idx = torch.zeros(1, dtype=torch.long)
-    assert float(_point_matching(R_pred, R_gt, idx, ctx_sym)) < 1e-5  # 30 deg is one of the sampled symmetries
-    assert float(_point_matching(R_pred, R_gt, idx, ctx_plain)) > 0.05
+    # any spin about the axis is within half a sampling step (2 pi / 315 rad) of a sampled symmetry
+    for deg in (30.0, 77.7, 181.3):
+        R_pred = torch.tensor(rotation_about([0, 0, 1], np.radians(deg)), dtype=torch.float32)[None]
+        assert float(_point_matching(R_pred, R_gt, idx, ctx_sym)) < 2e-4
+        assert float(_point_matching(R_pred, R_gt, idx, ctx_plain)) > 0.005
     assert float(_point_matching(R_gt, R_gt, idx, ctx_plain)) == 0.0
+
+
+def test_point_matching_is_in_metres_as_pypmloss():
+    """mean |R_pred X - X| over points and coordinates, X in metres: a half turn about z moves (x, y) to
+    (-x, -y): per point (2|x| + 2|y| + 0) / 3."""
+    pts = np.random.default_rng(2).normal(size=(500, 3)) * 30       # mm
+    ctx = PoseLossContext([_Model(pts, {"diameter": 100.0})], 0.01)
+    R_pred = torch.tensor(rotation_about([0, 0, 1], np.pi), dtype=torch.float32)[None]
+    got = float(_point_matching(R_pred, torch.eye(3)[None], torch.zeros(1, dtype=torch.long), ctx))
+    expect = float(np.mean((2 * np.abs(pts[:, 0]) + 2 * np.abs(pts[:, 1])) / 3) / 1000.0)
+    assert abs(got - expect) < 1e-6
+
+
+ABLATION_TERMS = {   # ReFlow6D's table 3: each switch removes its map and every loss that uses it
+    (): {"mask", "flow", "rho", "region", "rot", "centroid", "z", "composite"},
+    ("no_composite",): {"mask", "flow", "rho", "region", "rot", "centroid", "z"},
+    ("no_flow",): {"mask", "rho", "region", "rot", "centroid", "z"},
+    ("no_rho",): {"mask", "flow", "region", "rot", "centroid", "z"},
+    ("geometric",): {"mask", "xyz", "region", "rot", "centroid", "z"},
+}
+
+
+@pytest.mark.parametrize("ablation", list(ABLATION_TERMS), ids=lambda a: "+".join(a) or "full")
+def test_each_ablation_removes_exactly_its_loss_terms(ablation):
+    from reflow6d.config import Config, active_loss_terms, apply_ablations
+
+    cfg = apply_ablations(Config(), ablation)
+    cfg.model.head_channels = 32
+    net = ReFlow6D(cfg.model, 64)
+    b = _batch(B=2, n=16)
+    out = net(torch.randn(2, 3, 64, 64), b["coord"])
+    terms = compute_losses(out, b, cfg.loss, _ctx(), 1000.0)
+    assert set(terms) - {"total"} == ABLATION_TERMS[ablation] == set(active_loss_terms(cfg))

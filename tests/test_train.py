@@ -80,7 +80,8 @@ def test_schedule_warmup_flat_cosine():
 
 def test_config_rejects_unknown_keys_and_types(tmp_path):
     cfg = load_config(CONFIG)
-    assert cfg.train.lr == 1e-4 and cfg.train.batch_size == 8 and cfg.data.input_res == 256
+    assert cfg.train.lr == 8e-4 and cfg.train.weight_decay == 0.01 and cfg.train.batch_size == 8
+    assert cfg.data.input_res == 256 and cfg.data.min_visib == 0.3 and cfg.data.bbox_type == "amodal_clip"
     bad = tmp_path / "bad.yaml"
     bad.write_text("model:\n  backbone: resnet18\n  hed_channels: 12\n")
     with pytest.raises(InputError, match="model: unknown key 'hed_channels'"):
@@ -138,7 +139,7 @@ def _mean_rotation_error(ckpt, root, obj, n=8):
 @pytest.mark.blender
 @pytest.mark.slow
 def test_overfit_drives_rotation_error_down(overfit_data, tmp_path):
-    """8 rendered instances, 64 px crops, ResNet-18 with a 64-channel head, lr 1e-3, 200 iterations on the CPU."""
+    """8 rendered instances, 64 px crops, ResNet-18 with a 64-channel head, lr 1e-3, 600 iterations on the CPU."""
     root, obj = overfit_data
     torch.set_num_threads(2)
     run = tmp_path / "run"
@@ -150,13 +151,13 @@ def test_overfit_drives_rotation_error_down(overfit_data, tmp_path):
     assert r.exit_code == 0, r.output
     start, t_start, pred = _mean_rotation_error(run / "last.pt", root, obj)
     assert pred.iteration == 0 and pred.obj_ids == [obj]
-    r = CliRunner().invoke(main, args + ["--iterations", "200", "--resume"])
+    r = CliRunner().invoke(main, args + ["--iterations", "600", "--resume"])
     assert r.exit_code == 0, r.output
     end, t_end, pred = _mean_rotation_error(run / "last.pt", root, obj)
     print(f"overfit: mean rotation error {start:.1f} -> {end:.2f} deg, translation error {t_start:.1f} -> "
           f"{t_end:.1f} mm")
-    assert pred.iteration == 200
-    assert start > 30 and end < 10  # observed 112 -> 0.17 deg on the 8 rendered mug views
+    assert pred.iteration == 600
+    assert start > 30 and end < 1  # observed 0.08 deg on the 8 rendered mug views (GDRN head init: slow start)
     assert t_start > 200 and t_end < 30  # observed 567 -> 0.3 mm (objects at 450-550 mm)
     st = torch.load(run / "last.pt", weights_only=True)
     assert {"config", "obj_ids", "state_dict", "iteration"} <= set(st)
@@ -171,14 +172,14 @@ def test_overfit_drives_rotation_error_down(overfit_data, tmp_path):
     with pytest.raises(InputError, match="not in this checkpoint"):
         pred.predict(rgb, ins[0].K, boxes[:1], [obj + 7])
     rows = list(csv.DictReader(open(run / "log.csv")))
-    assert [int(x["iteration"]) for x in rows] == list(range(5, 201, 5))
+    assert [int(x["iteration"]) for x in rows] == [1] + list(range(5, 601, 5))   # the first step shows the balance
     assert {"mask", "flow", "rho", "region", "rot", "centroid", "z", "composite", "total"} <= set(rows[0])
     assert cv2.imread(str(run / "curves.png")) is not None
 
 
 @pytest.mark.parametrize("ablation, present, absent", [
-    ("no_flow", {"rho", "composite"}, {"flow", "xyz"}),
-    ("no_rho", {"flow", "composite"}, {"rho", "xyz"}),
+    ("no_flow", {"rho"}, {"flow", "xyz", "composite"}),      # the composite needs both maps
+    ("no_rho", {"flow"}, {"rho", "xyz", "composite"}),
     ("no_composite", {"flow", "rho"}, {"composite", "xyz"}),
     ("geometric", {"xyz", "region"}, {"flow", "rho", "composite"}),
 ])
