@@ -354,8 +354,10 @@ def markdown_table(result: dict, names: dict | None = None) -> str:
     names = names or {}
     head = ("| object | targets | AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S) 0.02d | 0.05d | 0.1d "
             "| re median (deg) | te median (mm) | keypoint MAE (px) |")
-    lines = [f"BOP evaluation of `{result['dataset']}` / {result['split']} (recalls in %).", "", head,
-             "|" + "---|" * 12]
+    lines = [f"BOP evaluation of `{result['dataset']}` / {result['split']} (recalls in %).", ""]
+    if "boxes" in result:
+        lines += [f"Boxes: {result['boxes'].get('description', result['boxes'].get('source'))}.", ""]
+    lines += [head, "|" + "---|" * 12]
 
     def row(label, s):
         a = s["ADD(-S)"]
@@ -404,7 +406,7 @@ def draw_boxes(rgb: np.ndarray, K, boxes: list[tuple]) -> np.ndarray:
 GREEN, BLUE = (0, 255, 0), (0, 0, 255)
 
 
-# ------------------------------------------------------------------------------------------------- inference
+# ------------------------------------------------------------------------------------------------- detections
 
 
 def load_detections(path) -> list[dict]:
@@ -423,40 +425,111 @@ def load_detections(path) -> list[dict]:
     return out
 
 
-def run_predictor(predictor, dataset_dir, split, scenes, targets, detections=None, progress=True) -> list[dict]:
-    """Pose estimates for every target image: on the GT visible boxes, or on the given detections.
-    `scenes`: bop.read_split."""
+# ------------------------------------------------------------------------------------------------- boxes
+GT_BOXES = "GT visible boxes (scene_gt_info bbox_visib)"
+
+
+def clip_box(box, width: int, height: int) -> list[float] | None:
+    """The part of a box (x, y, w, h: pixels x .. x + w - 1) inside a width x height image; None when empty."""
+    x, y, w, h = (float(v) for v in box)
+    x0, y0, x1, y1 = max(x, 0.0), max(y, 0.0), min(x + w, float(width)), min(y + h, float(height))
+    return [x0, y0, x1 - x0, y1 - y0] if x1 > x0 and y1 > y0 else None
+
+
+def box_iou(a, b) -> float:
+    """Intersection over union of two boxes (x, y, w, h)."""
+    inter = clip_box([a[0] - b[0], a[1] - b[1], a[2], a[3]], b[2], b[3])   # a in b's frame, cut to b
+    i = inter[2] * inter[3] if inter else 0.0
+    return float(i / (a[2] * a[3] + b[2] * b[3] - i))
+
+
+def box_draws(seed: int, scene_id: int, im_id: int, gt_index: int) -> np.ndarray:
+    """The 4 standard normal draws that jitter one GT instance's box: seeded by the instance, so a seed gives the
+    same boxes whatever else is evaluated, and every noise level scales the same draws."""
+    return np.random.default_rng([seed, scene_id, im_id, gt_index]).standard_normal(4)
+
+
+def jitter_box(box, sigma: float, z) -> list[float]:
+    """A box as a detector might give it: its centre shifted by sigma * z[0], sigma * z[1] times its width,
+    height, and width, height scaled by exp(sigma * z[2]), exp(sigma * z[3]). sigma 0: the box as it is."""
+    from .data import box_center
+
+    if sigma == 0:
+        return [float(v) for v in box]
+    x, y, w, h = (float(v) for v in box)
+    c = box_center(box) + sigma * np.asarray(z[:2], np.float64) * [w, h]
+    w2, h2 = w * float(np.exp(sigma * z[2])), h * float(np.exp(sigma * z[3]))
+    return [float(c[0]) - (w2 - 1) / 2, float(c[1]) - (h2 - 1) / 2, w2, h2]
+
+
+def _gt_boxes(sc: bop.Scene, im_id: int, objs) -> list[tuple[int, int, list]]:
+    """(gt index, obj_id, bbox_visib) of the image's GT instances of `objs` that have a visible box."""
+    gts, infos = sc.gt[im_id], sc.gt_info.get(im_id, [])
+    out = []
+    for g, gt in enumerate(gts):
+        bb = infos[g].get("bbox_visib", [-1, -1, -1, -1]) if g < len(infos) else [-1, -1, -1, -1]
+        if gt["obj_id"] in objs and bb[2] > 0 and bb[3] > 0:
+            out.append((g, gt["obj_id"], bb))
+    return out
+
+
+def box_description(noise: float, seed: int) -> str:
+    if not noise:
+        return GT_BOXES
+    return (f"GT visible boxes jittered like a detector's: centre + N(0, {noise:g}) x box size per axis, sides x "
+            f"exp(N(0, {noise:g})), seed {seed}, clipped to the image")
+
+
+def target_boxes(root, scenes, targets, known, detections=None, noise: float = 0.0,
+                 seed: int = 0) -> tuple[dict, dict]:
+    """The boxes to run the network on: ({(scene_id, im_id): [(obj_id, box, detection score or None)]}, their
+    record for metrics.json). Boxes of the target objects the predictor knows (`known`): the given detections,
+    else the GT visible boxes, jittered by `noise` (jitter_box, box_draws) and clipped to the image; a jittered box
+    left empty is dropped (a missed detection: its target counts as missing)."""
+    objs_of: dict = {}
+    for t in targets:
+        objs_of.setdefault((t["scene_id"], t["im_id"]), set()).add(t["obj_id"])
+    jobs: dict = {}
+    if detections is not None:
+        for d in detections:
+            if d["obj_id"] in objs_of.get((d["scene_id"], d["im_id"]), ()) and d["obj_id"] in known:
+                jobs.setdefault((d["scene_id"], d["im_id"]), []).append((d["obj_id"], d["bbox"], d["score"]))
+        return jobs, {"source": "detections", "n_boxes": sum(map(len, jobs.values()))}
+    sizes, ious, dropped = {}, [], 0
+    for (scene_id, im_id), objs in sorted(objs_of.items()):
+        sc = scenes[scene_id]
+        for g, obj_id, bb in _gt_boxes(sc, im_id, objs & set(known)):
+            box = [float(v) for v in bb]
+            if noise:
+                if scene_id not in sizes:
+                    sizes[scene_id] = bop.image_size(root, sc)
+                box = clip_box(jitter_box(bb, noise, box_draws(seed, scene_id, im_id, g)), *sizes[scene_id])
+                if box is None:
+                    dropped += 1
+                    continue
+                ious.append(box_iou(box, bb))
+            jobs.setdefault((scene_id, im_id), []).append((obj_id, box, None))
+    record = {"source": "gt_noisy" if noise else "gt", "description": box_description(noise, seed),
+              "noise": float(noise), "seed": int(seed) if noise else None,
+              "n_boxes": sum(map(len, jobs.values())), "n_dropped": dropped,
+              "mean_iou_with_gt": float(np.mean(ious)) if ious else (None if noise else 1.0)}
+    return jobs, record
+
+
+# ------------------------------------------------------------------------------------------------- inference
+def run_predictor(predictor, scenes, jobs: dict, progress=True) -> list[dict]:
+    """Pose estimates for the boxes `jobs` ({(scene_id, im_id): [(obj_id, box, detection score or None)]}, as
+    target_boxes gives them); an estimate's score is its detection's, else the predictor's."""
     from tqdm import tqdm
 
-    by_image: dict = {}
-    for t in targets:
-        by_image.setdefault((t["scene_id"], t["im_id"]), set()).add(t["obj_id"])
-    dets: dict = {}
-    for d in detections or []:
-        dets.setdefault((d["scene_id"], d["im_id"]), []).append(d)
-    known = {int(o) for o in predictor.obj_ids}
     estimates = []
-    for (scene_id, im_id), objs in tqdm(sorted(by_image.items()), desc="predict", unit="img",
-                                        disable=not progress):
+    for (scene_id, im_id), im_jobs in tqdm(sorted(jobs.items()), desc="predict", unit="img", disable=not progress):
         sc = scenes[scene_id]
-        if detections is None:
-            gts, infos = sc.gt[im_id], sc.gt_info.get(im_id, [])
-            jobs = []
-            for g, gt in enumerate(gts):
-                bb = infos[g].get("bbox_visib", [-1, -1, -1, -1]) if g < len(infos) else [-1, -1, -1, -1]
-                if gt["obj_id"] in objs and gt["obj_id"] in known and bb[2] > 0 and bb[3] > 0:
-                    jobs.append((gt["obj_id"], bb, None))
-        else:
-            jobs = [(d["obj_id"], d["bbox"], d["score"]) for d in dets.get((scene_id, im_id), [])
-                    if d["obj_id"] in objs and d["obj_id"] in known]
-        if not jobs:
-            continue
         rgb = read_image(bop.image_path(sc.dir, "rgb", im_id))
-        K = sc.K(im_id)
         t0 = time.perf_counter()
-        outs = predictor.predict(rgb, K, [tuple(j[1]) for j in jobs], [j[0] for j in jobs])
+        outs = predictor.predict(rgb, sc.K(im_id), [tuple(j[1]) for j in im_jobs], [j[0] for j in im_jobs])
         elapsed = time.perf_counter() - t0
-        for (obj_id, _, det_score), o in zip(jobs, outs):
+        for (obj_id, _, det_score), o in zip(im_jobs, outs):
             estimates.append({"scene_id": scene_id, "im_id": im_id, "obj_id": obj_id,
                               "score": float(det_score if det_score is not None else o.get("score", 1.0)),
                               "R": np.asarray(o["R"], np.float64).reshape(3, 3),
@@ -510,32 +583,65 @@ def write_reports(result: dict, out_dir, names=None) -> tuple[Path, Path]:
     return out_dir / "metrics.json", md
 
 
+def _check_box_noise(detections, noises) -> None:
+    if detections and any(noises):
+        raise InputError("--box-noise", "jitters the GT boxes; with --detections the detector's boxes are used "
+                                        "as they are (give one or the other)")
+
+
 def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="reflow6d", device="cpu",
-                        targets_filename=bop.TARGETS_FILE, vsd=True, n_overlays=20,
-                        progress=True) -> tuple[dict, dict]:
+                        targets_filename=bop.TARGETS_FILE, vsd=True, n_overlays=20, progress=True,
+                        box_noise: float = 0.0, box_seed: int = 0) -> tuple[dict, dict]:
     """Predict with a checkpoint on a split, score it, and write metrics.json, metrics.md, the BOP results CSV
-    and overlays under `out`. Returns (metrics, {"metrics_json", "metrics_md", "csv", "overlays": [...]})."""
+    and overlays under `out`. Boxes: `detections` (a BOP detections JSON), else the GT visible boxes jittered by
+    `box_noise` with `box_seed` (target_boxes; 0: as they are); metrics.json's "boxes" says which. The
+    checkpoint's objects are checked against the dataset's models_info.json and objects.yaml first
+    (Predictor.check_objects). Returns (metrics, {"metrics_json", "metrics_md", "csv", "overlays": [...]})."""
     from .bop_results import results_filename, write_results
     from .infer import Predictor
 
     data, out, checkpoint = Path(data), Path(out), Path(checkpoint)
+    _check_box_noise(detections, [box_noise])
     if not checkpoint.is_file():
         raise InputError(checkpoint, "checkpoint not found")
     names = bop.object_names(data)        # read first: a bad objects.yaml fails before the predictions
+    infos = bop.read_models_info(data)
     scenes = bop.read_split(data, split)
     targets, _ = load_targets(data, split, scenes, targets_filename)
     dets = load_detections(detections) if detections else None
     predictor = Predictor.from_checkpoint(checkpoint, device=device)
-    estimates = run_predictor(predictor, data, split, scenes, targets, dets, progress)
+    predictor.check_objects(infos, bop.models_info_path(data), names, bop.objects_yaml_path(data))
+    jobs, boxes = target_boxes(data, scenes, targets, {int(o) for o in predictor.obj_ids}, dets, box_noise,
+                               box_seed)
+    if detections:
+        boxes.update(file=str(detections), description=f"detections {detections}")
+    estimates = run_predictor(predictor, scenes, jobs, progress)
     out.mkdir(parents=True, exist_ok=True)
     csv = write_results(out / results_filename(method, data.name, split), estimates)
     result = evaluate_estimates(data, split, estimates, targets_filename, vsd=vsd, progress=progress)
-    result["method"], result["checkpoint"] = method, str(checkpoint)
-    result["boxes"] = str(detections) if detections else "GT visible boxes (scene_gt_info bbox_visib)"
-    overlays = write_overlays(data, split, scenes, estimates, bop.read_models_info(data), out / "overlays",
-                              n_overlays)
+    result["method"], result["checkpoint"], result["boxes"] = method, str(checkpoint), boxes
+    overlays = write_overlays(data, split, scenes, estimates, infos, out / "overlays", n_overlays)
     mj, md = write_reports(result, out, names)
     return result, {"metrics_json": mj, "metrics_md": md, "csv": csv, "overlays": overlays}
+
+
+def box_folder(noise: float) -> str:
+    """Subfolder of OUT for one --box-noise value when several are given."""
+    return "gt_boxes" if not noise else f"box_noise_{noise:g}"
+
+
+def box_comparison(rows: list[tuple[float, dict]]) -> str:
+    """boxes.md: one row per --box-noise value [(noise, metrics)], pooled numbers (recalls in %)."""
+    lines = ["Box settings compared (pooled over the dataset, recalls in %).", "",
+             "| boxes | folder | boxes run | dropped | mean IoU with GT | AR | AR_MSSD | AR_MSPD | ADD(-S) 0.1d |",
+             "|" + "---|" * 9]
+    for noise, m in rows:
+        b = m["boxes"]
+        label = f"noise {noise:g}, seed {b['seed']}" if noise else "GT"
+        lines.append(f"| {label} | {box_folder(noise)}/ | "
+                     f"{b['n_boxes']} | {b['n_dropped']} | {_fmt(b['mean_iou_with_gt'])} | {_fmt(m['AR'], 1)} | "
+                     f"{_fmt(m['AR_MSSD'], 1)} | {_fmt(m['AR_MSPD'], 1)} | {_fmt(m['ADD(-S)']['0.1'], 1)} |")
+    return "\n".join(lines) + "\n"
 
 
 @click.command("evaluate")
@@ -543,21 +649,49 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
               help="BOP dataset folder (models/, SPLIT/, camera.json, test_targets_bop19.json).")
 @click.option("--split", default="test", show_default=True, help="Split folder to evaluate.")
 @click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Trained ReFlow6D checkpoint (.pt).")
+              help="Trained ReFlow6D checkpoint (.pt); its objects must match the dataset's models_info.json "
+                   "and objects.yaml (checkpoints that predate the check only get a warning).")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Output folder: metrics.json, metrics.md, the BOP results CSV, overlays/.")
 @click.option("--detections", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="BOP detections JSON to take the boxes from (default: the GT visible boxes).")
+@click.option("--box-noise", "box_noise", type=click.FloatRange(min=0), multiple=True, metavar="SIGMA",
+              help="Jitter the GT visible boxes like a detector's, as the paper evaluates on detections: centre "
+                   "shifted by N(0, SIGMA) of the box size per axis, each side scaled by exp(N(0, SIGMA)), "
+                   "clipped to the image (a box left empty is a missed detection); 0: the GT boxes. Repeatable: "
+                   "with several values each is evaluated into its own subfolder of OUT (gt_boxes/, "
+                   "box_noise_SIGMA/) and OUT/boxes.md compares them; with one, OUT holds its files. Not with "
+                   "--detections.")
+@click.option("--box-seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of --box-noise: the same seed gives the same boxes (every SIGMA scales the same draws).")
 @click.option("--method", default="reflow6d", show_default=True, help="METHOD part of METHOD_DATASET-test.csv.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
 @click.option("--targets", "targets_filename", default="test_targets_bop19.json", show_default=True,
               help="Targets file in the dataset folder (used for split 'test').")
 @click.option("--no-vsd", is_flag=True, help="Skip VSD (no depth renders); AR_VSD and AR are then not reported.")
 @click.option("--overlays", "n_overlays", default=20, show_default=True, help="Number of overlay images to write.")
-def evaluate_cmd(data, split, checkpoint, out, detections, method, device, targets_filename, no_vsd, n_overlays):
+def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, method, device, targets_filename,
+                 no_vsd, n_overlays):
     """Run ReFlow6D on a split and score it with the BOP toolkit's metrics (AR, ADD(-S), keypoint MAE)."""
-    _, paths = evaluate_checkpoint(data, split, checkpoint, out, detections, method, device, targets_filename,
-                                   vsd=not no_vsd, n_overlays=n_overlays)
-    click.echo(paths["metrics_md"].read_text())
-    click.echo(f"wrote {paths['metrics_json']}, {paths['metrics_md']}, {paths['csv']} and "
-               f"{len(paths['overlays'])} overlays in {Path(out) / 'overlays'}")
+    noises = list(dict.fromkeys(float(x) for x in box_noise)) or [0.0]
+    _check_box_noise(detections, noises)
+    kw = {"detections": detections, "method": method, "device": device, "targets_filename": targets_filename,
+          "vsd": not no_vsd, "n_overlays": n_overlays, "box_seed": box_seed}
+    if len(noises) == 1:
+        _, paths = evaluate_checkpoint(data, split, checkpoint, out, box_noise=noises[0], **kw)
+        click.echo(paths["metrics_md"].read_text())
+        click.echo(f"wrote {paths['metrics_json']}, {paths['metrics_md']}, {paths['csv']} and "
+                   f"{len(paths['overlays'])} overlays in {Path(out) / 'overlays'}")
+        return
+    rows = []
+    for noise in noises:
+        m, _ = evaluate_checkpoint(data, split, checkpoint, Path(out) / box_folder(noise), box_noise=noise, **kw)
+        rows.append((noise, m))
+    md = Path(out) / "boxes.md"
+    from matting_render.io import atomic_target
+
+    with atomic_target(md) as tmp:
+        tmp.write_text(box_comparison(rows))
+    click.echo(md.read_text())
+    click.echo(f"wrote {md} and, per setting, metrics.json, metrics.md, the results CSV and overlays in "
+               + ", ".join(str(Path(out) / box_folder(n)) for n in noises))

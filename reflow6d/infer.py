@@ -4,20 +4,68 @@ Used by `reflow6d evaluate` / `predict`. Crops are test-time Dynamic Zoom-In (no
 """
 from __future__ import annotations
 
+import hashlib
+import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from matting_render import bop
 from matting_render.errors import InputError
+
+# Checkpoint fields that name its objects (written by reflow6d.train.save_checkpoint, checked by check_objects).
+OBJECT_FIELDS = ("obj_names", "models_info", "models_info_sha256")
+_UNCHECKED_WARNED: set = set()     # checkpoints already warned about (once per process)
+
+
+def _canonical(x):
+    """A models_info value made comparable across writers: numbers as floats rounded to 9 significant digits
+    (1 and 1.0, or last-bit noise, are the same), dict keys as strings."""
+    if isinstance(x, dict):
+        return {str(k): _canonical(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_canonical(v) for v in x]
+    if x is None or isinstance(x, (bool, str)):
+        return x
+    if isinstance(x, (int, float, np.number)):
+        return float(f"{float(x):.9g}")
+    return str(x)
+
+
+def models_fingerprint(entries: dict) -> str:
+    """sha256 (hex) of the canonical JSON (sorted keys, no spaces) of {obj_id: models_info entry}."""
+    text = json.dumps({str(int(k)): _canonical(v) for k, v in entries.items()}, sort_keys=True,
+                      separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def checkpoint_objects(root, obj_ids) -> dict:
+    """What a checkpoint stores to recognise its objects (reflow6d.train.save_checkpoint's `objects`):
+    {"obj_names": {obj_id: name} (models/objects.yaml; ids without a name left out), "models_info": {obj_id:
+    canonical models_info entry}, "models_info_sha256": models_fingerprint of those entries}."""
+    infos = bop.read_models_info(root)
+    entries = {int(o): _canonical(bop.model_info(infos, o, root)) for o in obj_ids}
+    names = bop.object_names(root)
+    return {"obj_names": {o: names[o] for o in entries if o in names}, "models_info": entries,
+            "models_info_sha256": models_fingerprint(entries)}
+
+
+def _entry_diff(a: dict, b: dict) -> list[str]:
+    """Keys whose values differ between two canonical models_info entries."""
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
 class Predictor:
     """Holds one model; `predict` runs all boxes of an image as one batch."""
 
-    def __init__(self, model, cfg, obj_ids, device="cpu", t_unit: float = 1000.0):
-        self.model, self.cfg, self.obj_ids = model, cfg, list(obj_ids)
+    def __init__(self, model, cfg, obj_ids, device="cpu", t_unit: float = 1000.0, objects: dict | None = None,
+                 path=None):
+        self.model, self.cfg, self.obj_ids = model, cfg, [int(o) for o in obj_ids]
         self.device, self.t_unit = device, t_unit
+        self.objects = dict(objects or {})     # the checkpoint's OBJECT_FIELDS ({} for an old checkpoint)
+        self.path = path                       # the checkpoint file, to name in messages
         import torch
 
         # NHWC convolutions: about 1.4x faster on the CPU (oneDNN) and on tensor cores; weights are unchanged
@@ -40,21 +88,60 @@ class Predictor:
         if not isinstance(st, dict) or {"config", "obj_ids", "state_dict"} - set(st):
             raise InputError(path, "not a reflow6d checkpoint (needs config, obj_ids, state_dict)")
         cfg = config_from_checkpoint(st["config"], path)
-        model = ReFlow6D(cfg.model, cfg.data.input_res)
-        model.load_state_dict(st["state_dict"])
+        model = ReFlow6D(cfg.model, cfg.data.input_res, n_objects=len(st["obj_ids"]))  # xyz boxes: state dict
+        try:
+            model.load_state_dict(st["state_dict"])
+        except RuntimeError:   # the network's layout changed since (an older version of reflow6d)
+            raise InputError(path, "the checkpoint's network does not match this version of reflow6d's "
+                                   "(head, class-aware outputs): retrain it") from None
         model.to(device)
-        p = cls(model, cfg, st["obj_ids"], device, float(st.get("t_unit", 1000.0)))
+        p = cls(model, cfg, st["obj_ids"], device, float(st.get("t_unit", 1000.0)),
+                {k: st[k] for k in OBJECT_FIELDS if k in st}, path)
         p.iteration = int(st.get("iteration", 0))
         return p
 
+    def check_objects(self, infos: dict, models_info_path, names: dict | None = None, names_path=None) -> None:
+        """Refuse a models_info (`infos`, read from `models_info_path`) or an objects.yaml (`names`, from
+        `names_path`) whose objects are not the checkpoint's: one InputError naming the file and what differs (a
+        trained object missing, its models_info entry changed, another name). Objects of the file that the
+        checkpoint was not trained on are fine. A checkpoint saved before the fields existed cannot be checked:
+        one warning on stderr per checkpoint, and it is used as it is."""
+        ck = f"checkpoint {self.path}" if self.path else "the checkpoint"
+        if "models_info_sha256" not in self.objects:
+            key = str(self.path)
+            if key not in _UNCHECKED_WARNED:
+                _UNCHECKED_WARNED.add(key)
+                print(f"warning: {self.path}: checkpoint stores no object names / models_info fingerprint (saved "
+                      "before they were recorded); cannot check that the dataset's objects are the ones it was "
+                      "trained on", file=sys.stderr)
+            return
+        missing = [o for o in self.obj_ids if o not in infos]
+        if missing:
+            raise InputError(models_info_path, f"lacks object(s) {missing} of {ck} (trained on {self.obj_ids}; "
+                                               f"this file has {sorted(infos)})")
+        here = {o: _canonical(infos[o]) for o in self.obj_ids}
+        if models_fingerprint(here) != self.objects["models_info_sha256"]:
+            stored = self.objects.get("models_info", {})
+            diffs = [f"obj {o}: {', '.join(_entry_diff(stored[o], here[o]))}" for o in self.obj_ids
+                     if o in stored and _entry_diff(stored[o], here[o])]
+            raise InputError(models_info_path, f"models differ from those {ck} was trained on ("
+                                               f"{'; '.join(diffs) or 'models_info sha256 differs'})")
+        trained = self.objects.get("obj_names", {})
+        renamed = [f"obj {o} is {names[o]!r} here, {trained[o]!r} in {ck}" for o in self.obj_ids
+                   if o in trained and o in (names or {}) and names[o] != trained[o]]
+        if renamed:
+            raise InputError(names_path, "; ".join(renamed))
+
     def predict(self, rgb: np.ndarray, K: np.ndarray, boxes: list, obj_ids: list[int]) -> list[dict]:
         """rgb HxWx3 uint8 RGB, K 3x3, boxes [(x, y, w, h)] px (BOP bbox_visib style), one obj_id per box.
-        Returns per box {"R" 3x3 float64, "t" (3,) mm, "score", "time" s, "maps": {"mask" hxw, "flow" hxwx2
-        (output-map pixels), "rho" hxw}} (maps absent from the model, e.g. the geometric baseline's flow, are 0/1)."""
+        Returns per box {"R" 3x3 float64, "t" (3,) mm, "score", "time" s, "maps": {"mask" hxw, "flow" hxwx2,
+        "rho" hxw}} (maps absent from the model, e.g. the geometric baseline's flow, are 0/1). "flow" is in
+        output-map pixels (an n x n map, n = input_res / 4): the network regresses it in those units, as
+        reflow6d.data's flow targets are, so it is returned as predicted; times side / n for full-image pixels."""
         import torch
 
         from .data import crop_for_inference
-        from .model import decode_pose
+        from .model import decode_pose, input_normalisation
 
         if len(boxes) != len(obj_ids):
             raise ValueError("predict: one obj_id per box")
@@ -68,7 +155,8 @@ class Predictor:
             raise InputError("rgb", f"expected HxWx3 uint8, got {rgb.shape} {rgb.dtype}")
         t0 = time.perf_counter()
         N, n = self.cfg.data.input_res, self.cfg.data.input_res // 4
-        crops = [crop_for_inference(rgb, b, N, self.cfg.data.pad_scale) for b in boxes]
+        norm = input_normalisation(self.cfg.model)
+        crops = [crop_for_inference(rgb, b, N, self.cfg.data.pad_scale, norm) for b in boxes]
         H, W = rgb.shape[:2]
         coords = []
         from .data import crop_pixel_to_image
@@ -80,12 +168,13 @@ class Predictor:
         B = len(boxes)
         Kt = torch.as_tensor(np.asarray(K, np.float64), dtype=torch.float32, device=self.device).expand(B, 3, 3)
         with torch.inference_mode():
-            out = self.model(img.contiguous(memory_format=torch.channels_last), f(coords))
+            out = self.model(img.contiguous(memory_format=torch.channels_last), f(coords),
+                             torch.tensor([self.obj_ids.index(int(o)) for o in obj_ids], device=self.device))
             R, t = decode_pose(out, Kt, f([c[1] for c in crops]), f([c[3] for c in crops]),
                                f([np.float64(c[2]) for c in crops]), n, self.t_unit)
         dt = (time.perf_counter() - t0) / B
         mask = out["mask"][:, 0].cpu().numpy()
-        flow = (out["flow"].permute(0, 2, 3, 1).cpu().numpy() * n if "flow" in out
+        flow = (out["flow"].permute(0, 2, 3, 1).cpu().numpy() if "flow" in out      # output-map pixels
                 else np.zeros(mask.shape + (2,), np.float32))
         rho = out["rho"][:, 0].cpu().numpy() if "rho" in out else np.ones_like(mask)
         res = []

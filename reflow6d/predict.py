@@ -12,6 +12,8 @@ from matting_render.io import read_image, read_json, write_json, write_png
 
 from . import metrics as M
 
+MIN_BOX_PX = 4     # a box must overlap the image by at least this many pixels each way
+
 
 def read_camera(path) -> np.ndarray:
     """K (3x3) from a BOP camera.json (fx, fy, cx, cy) or a {"cam_K": [9 floats]} file."""
@@ -34,6 +36,20 @@ def parse_bbox(text: str) -> list[float]:
     if len(box) != 4 or box[2] <= 0 or box[3] <= 0:
         raise InputError("--bbox", f"expected x,y,w,h with w, h > 0, got {text!r}")
     return box
+
+
+def check_box(box, width: int, height: int, where) -> None:
+    """Refuse a box outside the image, or overlapping it by under MIN_BOX_PX pixels either way (the network would
+    see padding only and still return a pose): one InputError naming `where` (--bbox, the detections file)."""
+    from .evaluate import clip_box
+
+    inside = clip_box(box, width, height)
+    shown = ",".join(f"{float(v):g}" for v in box)
+    if inside is None:
+        raise InputError(where, f"box {shown} lies outside the {width}x{height} image")
+    if min(inside[2], inside[3]) < MIN_BOX_PX:
+        raise InputError(where, f"box {shown} overlaps the {width}x{height} image by only {inside[2]:g}x"
+                                f"{inside[3]:g} px (at least {MIN_BOX_PX} px each way needed)")
 
 
 def _jobs(bbox, detections, obj, predictor_objs) -> list[tuple[int, list, float | None]]:
@@ -64,12 +80,16 @@ def _jobs(bbox, detections, obj, predictor_objs) -> list[tuple[int, list, float 
 @click.option("--image", required=True, type=click.Path(dir_okay=False, path_type=Path), help="RGB image.")
 @click.option("--camera", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Intrinsics: BOP camera.json (fx, fy, cx, cy) or {\"cam_K\": [9 numbers]}.")
-@click.option("--bbox", default=None, help="One box x,y,w,h in pixels (with --obj unless the model has one object).")
+@click.option("--bbox", default=None,
+              help=f"One box x,y,w,h in pixels (with --obj unless the model has one object); it must overlap the "
+                   f"image by at least {MIN_BOX_PX} px each way.")
 @click.option("--detections", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="BOP detections JSON of this image (bbox, category_id, score).")
 @click.option("--obj", type=int, default=None, help="Object id of --bbox, or a filter on --detections.")
 @click.option("--models-info", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="models_info.json, to draw each object's 3D box (otherwise its axes are drawn).")
+              help="The dataset's models_info.json: the checkpoint's objects are checked against it (ids and "
+                   "models_info entries) and each object's 3D box is drawn. Without it nothing can be checked "
+                   "(the image alone does not say which objects it shows) and the model axes are drawn.")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Output folder: poses.json and overlay.png.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
@@ -87,7 +107,11 @@ def predict_cmd(checkpoint, image, camera, bbox, detections, obj, models_info, o
         rgb = rgb.astype(np.uint8)
     info = bop.read_int_keyed(models_info) if models_info else {}
     predictor = Predictor.from_checkpoint(checkpoint, device=device)
+    if models_info:
+        predictor.check_objects(info, models_info)
     jobs = _jobs(bbox, detections, obj, [int(o) for o in predictor.obj_ids])
+    for _, box, _ in jobs:
+        check_box(box, rgb.shape[1], rgb.shape[0], "--bbox" if bbox is not None else detections)
     outs = predictor.predict(rgb, K, [tuple(j[1]) for j in jobs], [j[0] for j in jobs])
 
     poses, boxes = [], []

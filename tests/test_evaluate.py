@@ -222,6 +222,9 @@ class OraclePredictor:
     def from_checkpoint(cls, path, device="cpu"):
         return cls()
 
+    def check_objects(self, infos, models_info_path, names=None, names_path=None):
+        """The real check is tested with real checkpoints below; the oracle was trained on anything."""
+
     @staticmethod
     def _box_dist(K_, inst, box, obj_id):
         x, y, w, h = box
@@ -285,7 +288,8 @@ def test_evaluate_command_on_detections(bop, tmp_path, oracle):
                                             "--detections", str(det_path), "--no-vsd", "--overlays", "1"])
     assert res.exit_code == 0, res.output
     m = json.loads((out / "metrics.json").read_text())
-    assert m["AR_MSSD"] == 1.0 and m["AR"] is None and m["boxes"] == str(det_path)
+    assert m["AR_MSSD"] == 1.0 and m["AR"] is None
+    assert m["boxes"]["source"] == "detections" and m["boxes"]["file"] == str(det_path)
     back = read_results(next(out.glob("*.csv")))
     assert sorted(r["score"] for r in back) == sorted(d["score"] for d in dets)    # detection scores kept
     assert len(list((out / "overlays").iterdir())) == 1
@@ -331,10 +335,311 @@ def test_evaluate_checkpoint_with_the_real_predictor(bop, tmp_path):
     root, _ = bop
     cfg = load_config("configs/reflow6d.yaml", ["data.input_res=64", "model.head_channels=32"])
     ckpt = tmp_path / "untrained.pt"
-    save_checkpoint(ckpt, ReFlow6D(cfg.model, cfg.data.input_res), cfg, [1, 2], 0)
+    save_checkpoint(ckpt, ReFlow6D(cfg.model, cfg.data.input_res, n_objects=2), cfg, [1, 2], 0)
     m, paths = evaluate_checkpoint(root, "test", ckpt, tmp_path / "eval", vsd=True, progress=False)
     assert m["n_estimates"] == N_TARGETS and m["n_targets"] == N_TARGETS
     for key in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD"):
         assert 0.0 <= m[key] <= 1.0
     assert len(read_results(paths["csv"])) == N_TARGETS and len(paths["overlays"]) == len(SCENE)
     assert json.loads(paths["metrics_json"].read_text())["checkpoint"] == str(ckpt)
+
+
+# ------------------------------------------------------------------------------------------------- boxes
+def test_clip_box_and_iou():
+    from reflow6d.evaluate import box_iou, clip_box
+
+    assert clip_box([10, 20, 30, 40], W, H) == [10, 20, 30, 40]
+    assert clip_box([-5, 100, 20, 40], W, H) == [0, 100, 15, 20]
+    assert clip_box([500, 400, 30, 30], W, H) is None and clip_box([-30, 0, 30, 10], W, H) is None
+    assert box_iou([0, 0, 10, 10], [0, 0, 10, 10]) == 1.0
+    assert box_iou([0, 0, 10, 10], [5, 0, 10, 10]) == pytest.approx(50 / 150)
+    assert box_iou([0, 0, 10, 10], [20, 20, 5, 5]) == 0.0
+
+
+def test_jitter_box_follows_its_definition():
+    from reflow6d.evaluate import box_draws, jitter_box
+
+    box = [10.0, 20.0, 41.0, 31.0]
+    assert jitter_box(box, 0.0, box_draws(0, 0, 0, 0)) == box
+    z = np.array([box_draws(seed, 0, 1, 2) for seed in range(4000)])
+    j = np.array([jitter_box(box, 0.1, zi) for zi in z])
+    centre = j[:, :2] + (j[:, 2:] - 1) / 2
+    shift = (centre - [30.0, 35.0]) / [41.0, 31.0]                  # box centre x + (w - 1) / 2
+    scale = np.log(j[:, 2:] / [41.0, 31.0])
+    np.testing.assert_allclose(shift, 0.1 * z[:, :2], atol=1e-12)   # exactly the documented jitter
+    np.testing.assert_allclose(scale, 0.1 * z[:, 2:], atol=1e-12)
+    assert np.allclose(z.std(0), 1.0, atol=0.05) and np.allclose(z.mean(0), 0.0, atol=0.05)
+
+
+def _targets(root):
+    from matting_render import bop as B
+    from reflow6d.evaluate import load_targets
+
+    scenes = B.read_split(root, "test")
+    return scenes, load_targets(root, "test", scenes)[0]
+
+
+def test_target_boxes_noise_zero_is_gt_and_noise_is_seeded(bop):
+    from reflow6d.evaluate import target_boxes
+
+    root, _ = bop
+    scenes, targets = _targets(root)
+    info = json.loads((root / "test" / "000000" / "scene_gt_info.json").read_text())
+    gt_jobs, rec = target_boxes(root, scenes, targets, {1, 2})
+    assert gt_jobs == {(0, int(im)): [(g["obj_id"], [float(v) for v in i["bbox_visib"]], None)
+                                      for g, i in zip(SCENE_GT(root)[im], info[im])] for im in info}
+    assert rec == {"source": "gt", "description": "GT visible boxes (scene_gt_info bbox_visib)", "noise": 0.0,
+                   "seed": None, "n_boxes": N_TARGETS, "n_dropped": 0, "mean_iou_with_gt": 1.0}
+    assert target_boxes(root, scenes, targets, {1, 2}, noise=0.0, seed=7) == (gt_jobs, rec)
+    a = target_boxes(root, scenes, targets, {1, 2}, noise=0.1, seed=3)
+    assert a == target_boxes(root, scenes, targets, {1, 2}, noise=0.1, seed=3)       # deterministic
+    assert a[0] != gt_jobs and a[0] != target_boxes(root, scenes, targets, {1, 2}, noise=0.1, seed=4)[0]
+    assert a[1]["source"] == "gt_noisy" and a[1]["noise"] == 0.1 and a[1]["seed"] == 3
+    assert 0.3 < a[1]["mean_iou_with_gt"] < 1.0 and a[1]["n_boxes"] + a[1]["n_dropped"] == N_TARGETS
+    for jobs in a[0].values():
+        for _, (x, y, w, h), _ in jobs:
+            assert x >= 0 and y >= 0 and x + w <= W and y + h <= H and w > 0 and h > 0
+    only1, _ = target_boxes(root, scenes, targets, {1}, noise=0.1, seed=3)           # unknown objects: no boxes
+    assert {o for jobs in only1.values() for o, _, _ in jobs} == {1}
+
+
+def SCENE_GT(root):
+    return json.loads((root / "test" / "000000" / "scene_gt.json").read_text())
+
+
+def _one_error_line(res, where):
+    """The command failed with exit 2 and one line `error: WHERE...`."""
+    lines = res.output.strip().splitlines()
+    assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith(f"error: {where}"), res.output
+    return lines[0]
+
+
+def test_evaluate_box_noise_settings_into_subfolders(bop, tmp_path, oracle):
+    from reflow6d.cli import main
+
+    root, _ = bop
+    ckpt = tmp_path / "m.pt"
+    ckpt.write_bytes(b"x")
+    base = ["evaluate", "--data", str(root), "--checkpoint", str(ckpt), "--no-vsd", "--overlays", "0"]
+    res = CliRunner().invoke(main, base + ["--out", str(tmp_path / "plain")])
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "both"
+    res = CliRunner().invoke(main, base + ["--out", str(out), "--box-noise", "0", "--box-noise", "0.1",
+                                           "--box-noise", "3", "--box-seed", "5"])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in out.iterdir()) == ["box_noise_0.1", "box_noise_3", "boxes.md", "gt_boxes"]
+    read = lambda d: json.loads((d / "metrics.json").read_text())  # noqa: E731
+    plain, gt = read(tmp_path / "plain"), read(out / "gt_boxes")
+    assert gt == plain and gt["AR_MSSD"] == 1.0 and gt["boxes"]["source"] == "gt"       # noise 0 = GT boxes
+    assert "Boxes: GT visible boxes (scene_gt_info bbox_visib)." in (out / "gt_boxes" / "metrics.md").read_text()
+    for name, sigma in (("box_noise_0.1", 0.1), ("box_noise_3", 3.0)):
+        m = read(out / name)
+        b = m["boxes"]
+        assert (b["source"], b["noise"], b["seed"]) == ("gt_noisy", sigma, 5)
+        assert b["n_boxes"] + b["n_dropped"] == N_TARGETS and m["n_estimates"] == b["n_boxes"]
+        assert m["n_missing"] >= b["n_dropped"] and 0.0 <= m["AR_MSSD"] <= 1.0
+        assert f"N(0, {sigma:g})" in (out / name / "metrics.md").read_text()
+    md = (out / "boxes.md").read_text()
+    assert "| GT | gt_boxes/ | 5 | 0 | 1.00 |" in md and "| noise 3, seed 5 | box_noise_3/ |" in md
+    one = tmp_path / "one"
+    res = CliRunner().invoke(main, base + ["--out", str(one), "--box-noise", "0.1", "--box-seed", "5"])
+    assert res.exit_code == 0, res.output                             # one value: OUT holds its files
+    assert read(one) == read(out / "box_noise_0.1")
+
+
+def test_box_noise_with_detections_is_refused(bop, tmp_path, oracle):
+    from reflow6d.cli import main
+
+    root, _ = bop
+    det = tmp_path / "det.json"
+    det.write_text(json.dumps(_gt_detections(root)))
+    ckpt = tmp_path / "m.pt"
+    ckpt.write_bytes(b"x")
+    res = CliRunner().invoke(main, ["evaluate", "--data", str(root), "--checkpoint", str(ckpt), "--out",
+                                    str(tmp_path / "e"), "--detections", str(det), "--box-noise", "0.1"])
+    _one_error_line(res, "--box-noise")
+    assert not (tmp_path / "e").exists()
+
+
+# ------------------------------------------------------------------------------------------------- checkpoints
+SMALL = ["data.input_res=64", "model.head_channels=32"]
+
+
+def _save(path, obj_ids=(1, 2), root=None):
+    """An untrained checkpoint; with `root`, it records the objects of that dataset (as training does)."""
+    from reflow6d.infer import checkpoint_objects
+    from reflow6d.model import ReFlow6D
+    from reflow6d.train import load_config, save_checkpoint
+
+    cfg = load_config("configs/reflow6d.yaml", SMALL)
+    objects = checkpoint_objects(root, obj_ids) if root is not None else None
+    save_checkpoint(path, ReFlow6D(cfg.model, cfg.data.input_res, n_objects=len(obj_ids)), cfg, list(obj_ids), 0,
+                    objects=objects)
+    return path
+
+
+@pytest.fixture(scope="module")
+def named(bop, tmp_path_factory):
+    """A copy of the tiny dataset with objects.yaml, and a checkpoint that records its objects."""
+    import shutil
+
+    import yaml
+
+    d = tmp_path_factory.mktemp("named")
+    root = shutil.copytree(bop[0], d / "ds")
+    (root / "models" / "objects.yaml").write_text(yaml.safe_dump({1: {"name": "box"}, 2: {"name": "cylinder"}}))
+    return root, _save(d / "named.pt", root=root)
+
+
+def _variant(named, tmp_path, edit_info=None, names=None):
+    """A copy of the named dataset with its models_info edited by `edit_info(infos)` or other object names."""
+    import shutil
+
+    import yaml
+
+    root = shutil.copytree(named[0], tmp_path / "variant")
+    if edit_info:
+        p = root / "models" / "models_info.json"
+        infos = json.loads(p.read_text())
+        edit_info(infos)
+        p.write_text(json.dumps(infos))
+    if names:
+        (root / "models" / "objects.yaml").write_text(yaml.safe_dump({k: {"name": v} for k, v in names.items()}))
+    return root
+
+
+def test_checkpoint_records_its_objects_and_evaluates_on_its_dataset(named, tmp_path, capsys):
+    import torch
+
+    from reflow6d.evaluate import evaluate_checkpoint
+
+    root, ckpt = named
+    st = torch.load(ckpt, weights_only=True)
+    assert st["obj_ids"] == [1, 2] and st["obj_names"] == {1: "box", 2: "cylinder"}
+    assert set(st["models_info"]) == {1, 2} and len(st["models_info_sha256"]) == 64
+    m, _ = evaluate_checkpoint(root, "test", ckpt, tmp_path / "eval", vsd=False, n_overlays=0, progress=False)
+    assert m["n_estimates"] == N_TARGETS and 0.0 <= m["AR_MSSD"] <= 1.0
+    assert "warning" not in capsys.readouterr().err
+    # an object of the dataset the checkpoint was not trained on is no mismatch (one model per object)
+    one = _save(tmp_path / "one.pt", (1,), root)
+    m, _ = evaluate_checkpoint(root, "test", one, tmp_path / "eval1", vsd=False, n_overlays=0, progress=False)
+    assert m["n_estimates"] == 4
+
+
+def _drop_obj2(infos):
+    del infos["2"]
+
+
+def _grow_obj1(infos):
+    infos["1"]["diameter"] *= 1.1
+
+
+@pytest.mark.parametrize("edit, names, where, says", [
+    (_drop_obj2, None, "models_info.json", "lacks object(s) [2] of checkpoint"),
+    (_grow_obj1, None, "models_info.json", "obj 1: diameter"),
+    (None, {1: "box", 2: "mug"}, "objects.yaml", "obj 2 is 'mug' here, 'cylinder' in checkpoint"),
+])
+def test_evaluate_refuses_a_dataset_whose_objects_differ(named, tmp_path, edit, names, where, says):
+    from reflow6d.cli import main
+
+    root = _variant(named, tmp_path, edit, names)
+    res = CliRunner().invoke(main, ["evaluate", "--data", str(root), "--checkpoint", str(named[1]), "--out",
+                                    str(tmp_path / "e"), "--no-vsd"])
+    line = _one_error_line(res, root / "models" / where)
+    assert says in line and str(named[1]) in line
+    assert not (tmp_path / "e").exists()
+
+
+def test_old_checkpoint_still_evaluates_with_one_warning(bop, tmp_path, capsys):
+    from reflow6d.evaluate import evaluate_checkpoint
+
+    ckpt = _save(tmp_path / "old.pt")
+    for i in range(2):
+        m, _ = evaluate_checkpoint(bop[0], "test", ckpt, tmp_path / f"e{i}", vsd=False, n_overlays=0,
+                                   progress=False)
+        assert m["n_estimates"] == N_TARGETS
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and f"{ckpt}: checkpoint stores no object names" in err
+
+
+def test_predictor_returns_flow_in_output_map_pixels(bop):
+    """The network regresses flow in output-map pixels (reflow6d.data's targets); predict returns it as it is."""
+    import torch
+
+    from reflow6d.infer import Predictor
+    from reflow6d.model import ReFlow6D
+    from reflow6d.train import load_config
+
+    class FixedFlow(torch.nn.Module):
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, *args, **kwargs):
+            out = self.net(*args, **kwargs)
+            out["flow"] = torch.full_like(out["flow"], 0.25)
+            return out
+
+    cfg = load_config("configs/reflow6d.yaml", SMALL)
+    pred = Predictor(FixedFlow(ReFlow6D(cfg.model, cfg.data.input_res)), cfg, [1])
+    rgb = np.full((H, W, 3), 100, np.uint8)
+    (r,) = pred.predict(rgb, K, [(40.0, 30.0, 50.0, 40.0)], [1])
+    n = cfg.data.input_res // 4
+    assert r["maps"]["flow"].shape == (n, n, 2) and np.all(r["maps"]["flow"] == 0.25)
+
+
+# ------------------------------------------------------------------------------------------------- predict
+def _predict_args(root, tmp_path, ckpt, box="20,20,40,30", models_info=True):
+    cam = tmp_path / "K.json"
+    cam.write_text(json.dumps({"cam_K": K.ravel().tolist()}))
+    args = ["predict", "--checkpoint", str(ckpt), "--image", str(root / "test" / "000000" / "rgb" / "000001.png"),
+            "--camera", str(cam), "--obj", "1", "--out", str(tmp_path / "pred")]
+    if box is not None:
+        args += ["--bbox", box]
+    return args + (["--models-info", str(root / "models" / "models_info.json")] if models_info else [])
+
+
+@pytest.mark.parametrize("box, says", [
+    ("500,400,30,30", "box 500,400,30,30 lies outside the 160x120 image"),
+    ("158,0,30,30", "overlaps the 160x120 image by only 2x30 px"),
+    ("-29,-29,30,30", "by only 1x1 px"),
+])
+def test_predict_refuses_a_box_off_the_image(bop, tmp_path, oracle, box, says):
+    from reflow6d.cli import main
+
+    res = CliRunner().invoke(main, _predict_args(bop[0], tmp_path, tmp_path / "m.pt", box))
+    assert says in _one_error_line(res, "--bbox")
+    assert not (tmp_path / "pred").exists()
+
+
+def test_predict_takes_a_box_partly_off_the_image_and_checks_detections(bop, tmp_path, oracle):
+    from reflow6d.cli import main
+
+    root = bop[0]
+    res = CliRunner().invoke(main, _predict_args(root, tmp_path, tmp_path / "m.pt", "150,100,30,30"))
+    assert res.exit_code == 0, res.output
+    det = tmp_path / "det.json"
+    det.write_text(json.dumps([{"image_id": 1, "category_id": 1, "bbox": [10, 10, 30, 30], "score": 0.9},
+                               {"image_id": 1, "category_id": 1, "bbox": [-60, 10, 30, 30], "score": 0.8}]))
+    res = CliRunner().invoke(main, _predict_args(root, tmp_path, tmp_path / "m.pt", None) + ["--detections", str(det)])
+    assert "box -60,10,30,30 lies outside" in _one_error_line(res, det)
+
+
+def test_predict_checks_the_checkpoint_against_models_info(named, tmp_path):
+    from reflow6d.cli import main
+
+    root, ckpt = named
+    res = CliRunner().invoke(main, _predict_args(root, tmp_path, ckpt))
+    assert res.exit_code == 0 and "warning" not in res.output, res.output
+    changed = _variant(named, tmp_path, _grow_obj1)
+    res = CliRunner().invoke(main, _predict_args(changed, tmp_path, ckpt))
+    assert "obj 1: diameter" in _one_error_line(res, changed / "models" / "models_info.json")
+    fewer = _variant(named, tmp_path / "fewer", _drop_obj2)
+    res = CliRunner().invoke(main, _predict_args(fewer, tmp_path, ckpt))
+    assert "lacks object(s) [2]" in _one_error_line(res, fewer / "models" / "models_info.json")
+    res = CliRunner().invoke(main, _predict_args(changed, tmp_path, ckpt, models_info=False))
+    assert res.exit_code == 0 and "warning" not in res.output, res.output      # nothing to check against
+    old = _save(tmp_path / "old.pt")
+    res = CliRunner().invoke(main, _predict_args(root, tmp_path, old))
+    assert res.exit_code == 0, res.output
+    assert res.stderr.count("warning:") == 1 and "cannot check" in res.stderr
