@@ -592,37 +592,57 @@ def _check_box_noise(detections, noises) -> None:
 def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="reflow6d", device="cpu",
                         targets_filename=bop.TARGETS_FILE, vsd=True, n_overlays=20, progress=True,
                         box_noise: float = 0.0, box_seed: int = 0) -> tuple[dict, dict]:
-    """Predict with a checkpoint on a split, score it, and write metrics.json, metrics.md, the BOP results CSV
-    and overlays under `out`. Boxes: `detections` (a BOP detections JSON), else the GT visible boxes jittered by
-    `box_noise` with `box_seed` (target_boxes; 0: as they are); metrics.json's "boxes" says which. The
-    checkpoint's objects are checked against the dataset's models_info.json and objects.yaml first
-    (Predictor.check_objects). Returns (metrics, {"metrics_json", "metrics_md", "csv", "overlays": [...]})."""
+    """Predict with a checkpoint (or a list of them, one per object: `reflow6d train --per-object`) on a split,
+    score it, and write metrics.json, metrics.md, the BOP results CSV and overlays under `out`. Boxes:
+    `detections` (a BOP detections JSON), else the GT visible boxes jittered by `box_noise` with `box_seed`
+    (target_boxes; 0: as they are); metrics.json's "boxes" says which. The checkpoints' objects are checked
+    against the dataset's models_info.json and objects.yaml first (Predictor.check_objects). Returns (metrics,
+    {"metrics_json", "metrics_md", "csv", "overlays": [...]})."""
     from .bop_results import results_filename, write_results
-    from .infer import Predictor
 
-    data, out, checkpoint = Path(data), Path(out), Path(checkpoint)
+    data, out = Path(data), Path(out)
+    checkpoints = [Path(c) for c in (checkpoint if isinstance(checkpoint, (list, tuple)) else [checkpoint])]
     _check_box_noise(detections, [box_noise])
-    if not checkpoint.is_file():
-        raise InputError(checkpoint, "checkpoint not found")
+    for c in checkpoints:
+        if not c.is_file():
+            raise InputError(c, "checkpoint not found")
     names = bop.object_names(data)        # read first: a bad objects.yaml fails before the predictions
     infos = bop.read_models_info(data)
     scenes = bop.read_split(data, split)
     targets, _ = load_targets(data, split, scenes, targets_filename)
     dets = load_detections(detections) if detections else None
-    predictor = Predictor.from_checkpoint(checkpoint, device=device)
-    predictor.check_objects(infos, bop.models_info_path(data), names, bop.objects_yaml_path(data))
-    jobs, boxes = target_boxes(data, scenes, targets, {int(o) for o in predictor.obj_ids}, dets, box_noise,
-                               box_seed)
+    predictors = _predictors(checkpoints, device, infos, names, data)
+    estimates, boxes = [], {}
+    for predictor in predictors:
+        jobs, boxes = target_boxes(data, scenes, targets, {int(o) for o in predictor.obj_ids}, dets, box_noise,
+                                   box_seed)
+        estimates += run_predictor(predictor, scenes, jobs, progress)
     if detections:
         boxes.update(file=str(detections), description=f"detections {detections}")
-    estimates = run_predictor(predictor, scenes, jobs, progress)
     out.mkdir(parents=True, exist_ok=True)
     csv = write_results(out / results_filename(method, data.name, split), estimates)
     result = evaluate_estimates(data, split, estimates, targets_filename, vsd=vsd, progress=progress)
-    result["method"], result["checkpoint"], result["boxes"] = method, str(checkpoint), boxes
+    result["method"], result["boxes"] = method, boxes
+    result["checkpoint"] = str(checkpoints[0]) if len(checkpoints) == 1 else [str(c) for c in checkpoints]
     overlays = write_overlays(data, split, scenes, estimates, infos, out / "overlays", n_overlays)
     mj, md = write_reports(result, out, names)
     return result, {"metrics_json": mj, "metrics_md": md, "csv": csv, "overlays": overlays}
+
+
+def _predictors(checkpoints, device, infos, names, data) -> list:
+    """One Predictor per checkpoint, each checked against the dataset's objects; no object in two of them."""
+    from .infer import Predictor
+
+    predictors, seen = [], {}
+    for c in checkpoints:
+        p = Predictor.from_checkpoint(c, device=device)
+        p.check_objects(infos, bop.models_info_path(data), names, bop.objects_yaml_path(data))
+        for o in p.obj_ids:
+            if int(o) in seen:
+                raise InputError(c, f"object {o} is also in {seen[int(o)]}: give one checkpoint per object")
+            seen[int(o)] = c
+        predictors.append(p)
+    return predictors
 
 
 def box_folder(noise: float) -> str:
@@ -648,9 +668,10 @@ def box_comparison(rows: list[tuple[float, dict]]) -> str:
 @click.option("--data", "data", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="BOP dataset folder (models/, SPLIT/, camera.json, test_targets_bop19.json).")
 @click.option("--split", default="test", show_default=True, help="Split folder to evaluate.")
-@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
+@click.option("--checkpoint", required=True, multiple=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Trained ReFlow6D checkpoint (.pt); its objects must match the dataset's models_info.json "
-                   "and objects.yaml (checkpoints that predate the check only get a warning).")
+                   "and objects.yaml (checkpoints that predate the check only get a warning). Repeatable: one "
+                   "checkpoint per object, as `reflow6d train --per-object` writes them.")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Output folder: metrics.json, metrics.md, the BOP results CSV, overlays/.")
 @click.option("--detections", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -678,14 +699,15 @@ def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, 
     kw = {"detections": detections, "method": method, "device": device, "targets_filename": targets_filename,
           "vsd": not no_vsd, "n_overlays": n_overlays, "box_seed": box_seed}
     if len(noises) == 1:
-        _, paths = evaluate_checkpoint(data, split, checkpoint, out, box_noise=noises[0], **kw)
+        _, paths = evaluate_checkpoint(data, split, list(checkpoint), out, box_noise=noises[0], **kw)
         click.echo(paths["metrics_md"].read_text())
         click.echo(f"wrote {paths['metrics_json']}, {paths['metrics_md']}, {paths['csv']} and "
                    f"{len(paths['overlays'])} overlays in {Path(out) / 'overlays'}")
         return
     rows = []
     for noise in noises:
-        m, _ = evaluate_checkpoint(data, split, checkpoint, Path(out) / box_folder(noise), box_noise=noise, **kw)
+        m, _ = evaluate_checkpoint(data, split, list(checkpoint), Path(out) / box_folder(noise), box_noise=noise,
+                                   **kw)
         rows.append((noise, m))
     md = Path(out) / "boxes.md"
     from matting_render.io import atomic_target

@@ -643,3 +643,18 @@ def test_predict_checks_the_checkpoint_against_models_info(named, tmp_path):
     res = CliRunner().invoke(main, _predict_args(root, tmp_path, old))
     assert res.exit_code == 0, res.output
     assert res.stderr.count("warning:") == 1 and "cannot check" in res.stderr
+
+
+def test_one_checkpoint_per_object_evaluates_every_target(named, tmp_path):
+    """`reflow6d train --per-object` writes one checkpoint per object: evaluate takes them together, each object
+    predicted by its own; an object in two checkpoints is refused."""
+    from reflow6d.evaluate import evaluate_checkpoint
+
+    root, _ = named
+    one, two = _save(tmp_path / "one.pt", (1,), root), _save(tmp_path / "two.pt", (2,), root)
+    m, _ = evaluate_checkpoint(root, "test", [one, two], tmp_path / "eval", vsd=False, progress=False)
+    assert m["n_estimates"] == N_TARGETS and m["n_missing"] == 0
+    assert m["checkpoint"] == [str(one), str(two)]
+    both = _save(tmp_path / "both.pt", (1, 2), root)
+    with pytest.raises(InputError, match="object 1 is also in"):
+        evaluate_checkpoint(root, "test", [one, both], tmp_path / "eval2", vsd=False, progress=False)

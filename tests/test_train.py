@@ -233,3 +233,19 @@ def test_backbone_checkpoint_file_loads_by_name_and_bad_files_are_input_errors(t
         ReFlow6D(ModelConfig(backbone="vgg16"), 64)
     with pytest.raises(InputError, match="checkpoint not found"):
         Predictor.from_checkpoint(tmp_path / "missing.pt")
+
+
+def test_per_object_mode_trains_one_model_per_object(tmp_path):
+    """`--per-object`: one run folder per object, named after it, each checkpoint holding that object only."""
+    from bop_fixture import write_fixture
+
+    root = write_fixture(tmp_path / "ds", n_images=4, n_objects=2)
+    args = ["train", "--data", str(root), "--config", CONFIG, "--out", str(tmp_path / "runs"), "--per-object",
+            "--iterations", "2", "--device", "cpu", "--batch-size", "2", "--set", "data.input_res=64",
+            "--set", "model.head_channels=32", "--set", "data.n_model_points=100"]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    for oid, name in ((1, "wedge_0"), (2, "wedge_1")):
+        st = torch.load(tmp_path / "runs" / name / "last.pt", weights_only=True)
+        assert st["obj_ids"] == [oid] and st["iteration"] == 2
+    assert r.output.count("loss terms, first -> last") == 2
