@@ -46,7 +46,10 @@ def synthetic_batch(B, N):
             "xyz": torch.rand(B, 3, n, n, generator=g), "xyz_valid": mask, "regions": (mask[:, 0] * 7).long(),
             "coord": torch.rand(B, 2, n, n, generator=g), "bg": torch.rand(B, 3, n, n, generator=g),
             "R": torch.eye(3).expand(B, 3, 3), "t": torch.tensor([[10.0, -5.0, 500.0]]).expand(B, 3),
-            "site": torch.zeros(B, 3), "obj_index": torch.zeros(B, dtype=torch.long)}
+            "site": torch.zeros(B, 3), "obj_index": torch.zeros(B, dtype=torch.long),
+            "K": torch.tensor([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]).expand(B, 3, 3),
+            "center": torch.tensor([[330.0, 235.0]]).expand(B, 2), "box_wh": torch.tensor([[80.0, 80.0]]).expand(B, 2),
+            "side": torch.full((B,), 120.0)}
 
 
 def bench_train(cfg: Config, N, batch, iters):

@@ -41,7 +41,7 @@ loss:
   z: 1.0
   composite: 1.0
   no_composite: false       # ablation
-  max_sym_disc_step: 0.01   # continuous symmetries sampled as GDR-Net (rad)
+  max_sym_disc_step: 0.01   # continuous symmetries sampled as GDR-Net (bop_toolkit: fraction of the diameter)
 train:
   iterations: 40000
   batch_size: 8

@@ -119,7 +119,10 @@ def calibration_view(dataset, inst, out_dir, rho_samples: int, screen_image):
     from . import bop
     from .render import MatteView
 
-    rfa = inst.rfa
+    path, where = inst.json_path("scene_rfa"), f"image {inst.im_id} instance {inst.gt_index}"
+    rfa = {k: bop.require(inst.rfa, k, path, where) for k in ("screen_depth_mm", "ior", "code")}
+    bop.require(rfa["code"], "subpixel", path, where)
+    bop.require(rfa["code"], "margin", path, where)
     return MatteView(
         mesh_path=str(bop.model_path(dataset, inst.obj_id)), R=inst.R.tolist(), t=inst.t.tolist(),
         K=inst.K.tolist(), width=inst.width, height=inst.height, out_dir=str(out_dir),
@@ -138,7 +141,8 @@ def compare_with_render(inst, frames_dir: Path, background: np.ndarray) -> dict:
     ref = combined_rgb(frames_dir / man["screen_images"][0]["file"])
     m = bop.read_matte(inst)
     C = composite(background, m.flow, m.rho, m.mask)[y0:y1, x0:x1]
-    bx, by, bw, bh = inst.info["bbox_obj"]
+    bx, by, bw, bh = bop.require(inst.info, "bbox_obj", inst.json_path("scene_gt_info"),
+                                 f"image {inst.im_id} instance {inst.gt_index}")
     sx0, sy0 = max(bx, x0) - x0, max(by, y0) - y0
     sx1, sy1 = min(bx + bw + 1, x1) - x0, min(by + bh + 1, y1) - y0
     a, b = C[sy0:sy1, sx0:sx1], ref[sy0:sy1, sx0:sx1]

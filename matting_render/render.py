@@ -115,11 +115,13 @@ def _field_value(tp, value, where: str):
         if not isinstance(value, list):
             raise InputError(where, f"expected a list, got {type(value).__name__}")
         return [from_dict(typing.get_args(tp)[0], x, f"{where}[{i}]") for i, x in enumerate(value)]
-    if tp in (int, float, bool):
-        try:
-            return tp(value)
-        except (TypeError, ValueError):
-            raise InputError(where, f"expected {tp.__name__}, got {value!r}") from None
+    if tp in (int, float, bool):   # JSON gives ints for whole floats; nothing else is converted
+        ok = isinstance(value, bool) if tp is bool else (
+            isinstance(value, int) and not isinstance(value, bool) if tp is int
+            else isinstance(value, (int, float)) and not isinstance(value, bool))
+        if not ok:
+            raise InputError(where, f"expected {tp.__name__}, got {value!r}")
+        return tp(value)
     return value
 
 

@@ -67,7 +67,7 @@ def contact_sheet(dataset, max_instances: int = 24, size: int = 128) -> np.ndarr
     minfo = bop.read_models_info(dataset)
     rows = []
     for inst in insts:
-        panels = instance_panels(inst, minfo[inst.obj_id], size)
+        panels = instance_panels(inst, bop.model_info(minfo, inst.obj_id, dataset), size)
         gap = np.full((size, 4, 3), 255, np.uint8)
         rows.append(np.concatenate(sum(([p, gap] for p in panels), [])[:-1], axis=1))
     gap = np.full((4, rows[0].shape[1], 3), 255, np.uint8)

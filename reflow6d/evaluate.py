@@ -414,8 +414,12 @@ def load_detections(path) -> list[dict]:
     data = read_json(path)
     if isinstance(data, dict):
         data = data.get("detections", data.get("annotations", []))
+    if not isinstance(data, list):
+        raise InputError(path, "expected a list of detections (or {\"detections\": [...]})")
     out = []
     for i, d in enumerate(data):
+        if not isinstance(d, dict):
+            raise InputError(path, f"detection {i} is not an object with image_id, category_id, bbox")
         try:
             out.append({"scene_id": int(d.get("scene_id", 0)), "im_id": int(d.get("image_id", d.get("im_id"))),
                         "obj_id": int(d.get("category_id", d.get("obj_id"))),
@@ -612,11 +616,14 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
     targets, _ = load_targets(data, split, scenes, targets_filename)
     dets = load_detections(detections) if detections else None
     predictors = _predictors(checkpoints, device, infos, names, data)
-    estimates, boxes = [], {}
-    for predictor in predictors:
-        jobs, boxes = target_boxes(data, scenes, targets, {int(o) for o in predictor.obj_ids}, dets, box_noise,
-                                   box_seed)
-        estimates += run_predictor(predictor, scenes, jobs, progress)
+    jobs, boxes = target_boxes(data, scenes, targets, {int(o) for p in predictors for o in p.obj_ids}, dets,
+                               box_noise, box_seed)
+    runs = []
+    for p in predictors:
+        own = {int(o) for o in p.obj_ids}
+        mine = {k: [j for j in v if j[0] in own] for k, v in jobs.items()}
+        runs.append(run_predictor(p, scenes, {k: v for k, v in mine.items() if v}, progress))
+    estimates = _same_time_per_image(runs)
     if detections:
         boxes.update(file=str(detections), description=f"detections {detections}")
     out.mkdir(parents=True, exist_ok=True)
@@ -627,6 +634,16 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
     overlays = write_overlays(data, split, scenes, estimates, infos, out / "overlays", n_overlays)
     mj, md = write_reports(result, out, names)
     return result, {"metrics_json": mj, "metrics_md": md, "csv": csv, "overlays": overlays}
+
+
+def _same_time_per_image(runs: list[list[dict]]) -> list[dict]:
+    """The estimates of every predictor's run, each carrying its image's whole time (BOP: the same on every row
+    of an image): with one checkpoint per object, the sum of their times on that image."""
+    total: dict = {}
+    for estimates in runs:
+        for key, t in {(e["scene_id"], e["im_id"]): e["time"] for e in estimates}.items():
+            total[key] = total.get(key, 0.0) + t
+    return [dict(e, time=total[(e["scene_id"], e["im_id"])]) for estimates in runs for e in estimates]
 
 
 def _predictors(checkpoints, device, infos, names, data) -> list:

@@ -4,6 +4,7 @@ Used by `reflow6d evaluate` / `predict`. Crops are test-time Dynamic Zoom-In (no
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import sys
@@ -41,6 +42,18 @@ def models_fingerprint(entries: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def read_checkpoint(path, device="cpu", purpose: str = "") -> dict:
+    """torch.load of a checkpoint (tensors and plain data only), or one InputError line: torch's own messages for
+    a truncated or foreign file run over several lines and advise unsafe loading."""
+    import torch
+
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # noqa: BLE001 -- truncated zip, pickle errors, foreign formats
+        raise InputError(path, f"cannot read checkpoint{purpose}: truncated, damaged or not a reflow6d checkpoint "
+                               f"({type(e).__name__})") from None
+
+
 def checkpoint_objects(root, obj_ids) -> dict:
     """What a checkpoint stores to recognise its objects (reflow6d.train.save_checkpoint's `objects`):
     {"obj_names": {obj_id: name} (models/objects.yaml; ids without a name left out), "models_info": {obj_id:
@@ -73,7 +86,6 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path, device: str = "cpu") -> Predictor:
-        import torch
 
         from .config import config_from_checkpoint
         from .model import ReFlow6D
@@ -81,14 +93,13 @@ class Predictor:
         path = Path(path)
         if not path.is_file():
             raise InputError(path, "checkpoint not found")
-        try:
-            st = torch.load(path, map_location=device, weights_only=True)
-        except Exception as e:  # truncated or foreign file
-            raise InputError(path, f"cannot read checkpoint ({e})") from None
+        st = read_checkpoint(path, device)
         if not isinstance(st, dict) or {"config", "obj_ids", "state_dict"} - set(st):
             raise InputError(path, "not a reflow6d checkpoint (needs config, obj_ids, state_dict)")
         cfg = config_from_checkpoint(st["config"], path)
-        model = ReFlow6D(cfg.model, cfg.data.input_res, n_objects=len(st["obj_ids"]))  # xyz boxes: state dict
+        # the state dict holds every weight: no pretrained or backbone file is needed (nor looked for) here
+        bare = dataclasses.replace(cfg.model, pretrained=False, backbone_ckpt="")
+        model = ReFlow6D(bare, cfg.data.input_res, n_objects=len(st["obj_ids"]))  # xyz boxes: state dict
         try:
             model.load_state_dict(st["state_dict"])
         except RuntimeError:   # the network's layout changed since (an older version of reflow6d)

@@ -8,7 +8,6 @@ import torch.nn.functional as F
 
 from matting_render.geometry import rotation_angle_deg
 
-from . import geometry
 from .config import LossConfig
 
 
@@ -64,9 +63,10 @@ def _point_matching(R_pred, R_gt, obj_index, ctx: PoseLossContext):
 def predicted_pose(out: dict, batch: dict, t_unit: float):
     """Egocentric rotation and translation (mm) from the network's allocentric rot6d and SITE, as at test time
     (GDRNPP's pose_from_pred_centroid_z: allocentric -> egocentric with the predicted translation)."""
-    map_res = batch["mask"].shape[-1]
-    t = geometry.site_decode(out["site"], batch["K"], batch["center"], batch["box_wh"], batch["side"], map_res)
-    return geometry.allo_to_ego(out["R_allo"], t), t * t_unit
+    from .model import decode_pose
+
+    return decode_pose(out, batch["K"], batch["center"], batch["box_wh"], batch["side"], batch["mask"].shape[-1],
+                       t_unit)
 
 
 def compute_losses(out: dict, batch: dict, cfg: LossConfig, ctx: PoseLossContext, t_unit: float):

@@ -171,10 +171,20 @@ def save_checkpoint(path, model, cfg: Config, obj_ids, iteration, optimizer=None
 
 def _resume(run: _Run, csv_path: Path) -> int:
     """Model, optimiser and schedule from run.ckpt_path; log rows after it dropped. Returns its iteration."""
-    import torch
 
-    st = torch.load(run.ckpt_path, map_location=run.device, weights_only=True)
-    run.model.load_state_dict(st["state_dict"])
+    from .infer import read_checkpoint
+
+    st = read_checkpoint(run.ckpt_path, run.device, " to resume")
+    if list(st.get("obj_ids", [])) != list(run.obj_ids):
+        raise InputError(run.ckpt_path, f"was trained on objects {st.get('obj_ids')}, this run has {run.obj_ids}: "
+                                        "use another --out (or train without --resume)")
+    if run.objects and st.get("models_info_sha256") not in (None, run.objects.get("models_info_sha256")):
+        raise InputError(run.ckpt_path, "was trained on other models (models_info.json differs): use another --out")
+    try:
+        run.model.load_state_dict(st["state_dict"])
+    except RuntimeError:
+        raise InputError(run.ckpt_path, "its network differs from this config's (head, input size, objects): "
+                                        "resume with the run's config.yaml, or use another --out") from None
     if "optimizer" in st:
         run.optim.load_state_dict(st["optimizer"])
         run.sched.load_state_dict(st["scheduler"])

@@ -652,9 +652,15 @@ def test_one_checkpoint_per_object_evaluates_every_target(named, tmp_path):
 
     root, _ = named
     one, two = _save(tmp_path / "one.pt", (1,), root), _save(tmp_path / "two.pt", (2,), root)
-    m, _ = evaluate_checkpoint(root, "test", [one, two], tmp_path / "eval", vsd=False, progress=False)
+    m, paths = evaluate_checkpoint(root, "test", [one, two], tmp_path / "eval", vsd=False, progress=False)
     assert m["n_estimates"] == N_TARGETS and m["n_missing"] == 0
-    assert m["checkpoint"] == [str(one), str(two)]
+    assert m["checkpoint"] == [str(one), str(two)] and m["boxes"]["n_boxes"] == N_TARGETS
+    from reflow6d.bop_results import read_results
+
+    times = {}
+    for r in read_results(paths["csv"]):      # BOP: one time per image, on every row of it
+        times.setdefault((r["scene_id"], r["im_id"]), set()).add(r["time"])
+    assert all(len(t) == 1 for t in times.values())
     both = _save(tmp_path / "both.pt", (1, 2), root)
     with pytest.raises(InputError, match="object 1 is also in"):
         evaluate_checkpoint(root, "test", [one, both], tmp_path / "eval2", vsd=False, progress=False)

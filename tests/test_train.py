@@ -249,3 +249,21 @@ def test_per_object_mode_trains_one_model_per_object(tmp_path):
         st = torch.load(tmp_path / "runs" / name / "last.pt", weights_only=True)
         assert st["obj_ids"] == [oid] and st["iteration"] == 2
     assert r.output.count("loss terms, first -> last") == 2
+
+
+def test_resume_refuses_a_damaged_checkpoint_or_other_objects(tmp_path):
+    from bop_fixture import write_fixture
+
+    root = write_fixture(tmp_path / "ds", n_images=4, n_objects=2)
+    run = tmp_path / "run"
+    args = ["train", "--data", str(root), "--config", CONFIG, "--out", str(run), "--iterations", "1", "--device",
+            "cpu", "--batch-size", "2", "--set", "data.input_res=64", "--set", "model.head_channels=32",
+            "--set", "data.n_model_points=100"]
+    assert CliRunner().invoke(main, args + ["--obj", "1"]).exit_code == 0
+    r = CliRunner().invoke(main, args + ["--obj", "2", "--resume"])
+    assert r.exit_code == 2 and "was trained on objects [1]" in r.output and r.output.count("\n") == 1
+    r = CliRunner().invoke(main, args + ["--obj", "1", "--resume", "--set", "model.head_channels=64"])
+    assert r.exit_code == 2 and "its network differs" in r.output
+    (run / "last.pt").write_bytes(b"not a checkpoint")
+    r = CliRunner().invoke(main, args + ["--obj", "1", "--resume"])
+    assert r.exit_code == 2 and "cannot read checkpoint to resume" in r.output and r.output.count("\n") == 1
