@@ -233,7 +233,16 @@ def load_backbone_checkpoint(backbone: nn.Module, path, why: str = "") -> int:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "backbone checkpoint not found")
-    sd = torch.load(path, map_location="cpu", weights_only=True)
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        sd = load_file(str(path))
+    else:
+        try:
+            sd = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 -- truncated zip, pickle errors, foreign formats
+            raise InputError(path, f"cannot read backbone checkpoint: not a torch state-dict file "
+                                   f"({type(e).__name__})") from None
     for key in ("state_dict", "model"):
         if isinstance(sd, dict) and key in sd and isinstance(sd[key], dict):
             sd = sd[key]

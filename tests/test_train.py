@@ -231,6 +231,14 @@ def test_backbone_checkpoint_file_loads_by_name_and_bad_files_are_input_errors(t
         ReFlow6D(ModelConfig(backbone_ckpt=str(tmp_path / "other.pth")), 64)
     with pytest.raises(InputError, match="unknown backbone"):
         ReFlow6D(ModelConfig(backbone="vgg16"), 64)
+    (tmp_path / "junk.pth").write_bytes(b"not a state dict")
+    with pytest.raises(InputError, match="not a torch state-dict file"):
+        ReFlow6D(ModelConfig(backbone_ckpt=str(tmp_path / "junk.pth")), 64)
+    from safetensors.torch import save_file
+
+    save_file({k: v.contiguous() for k, v in src.state_dict().items()}, str(tmp_path / "resnet18.safetensors"))
+    net = ReFlow6D(ModelConfig(backbone_ckpt=str(tmp_path / "resnet18.safetensors")), 64)
+    assert torch.equal(net.backbone.layer4[1].conv2.weight, src.layer4[1].conv2.weight)
     with pytest.raises(InputError, match="checkpoint not found"):
         Predictor.from_checkpoint(tmp_path / "missing.pt")
 
