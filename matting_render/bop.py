@@ -176,12 +176,7 @@ def object_names(root) -> dict[int, str]:
     p = objects_yaml_path(root)
     if not p.is_file():
         return {}
-    import yaml
-
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError:
-        raise InputError(p, "not valid YAML") from None
+    data = io.read_yaml(p) or {}
     if not isinstance(data, dict):
         raise InputError(p, "expected a mapping obj_id -> {name, source, ior}")
     names = {}
@@ -312,6 +307,12 @@ class Instance:
         return float(self.info.get("visib_fract", 1.0))
 
 
+def depth_scale(scene: Scene, im_id: int, camera: dict) -> float:
+    """mm per depth PNG unit of an image: its scene_camera.json depth_scale, else camera.json's (`camera`,
+    read_camera), else 1."""
+    return float(scene.camera[im_id].get("depth_scale", camera.get("depth_scale", 1.0)))
+
+
 def image_size(root, scene: Scene) -> tuple[int, int]:
     """(width, height) from camera.json, else from the scene's first RGB image."""
     cam = read_camera(root)
@@ -325,7 +326,7 @@ def image_size(root, scene: Scene) -> tuple[int, int]:
 def scene_instances(root, scene: Scene, obj_ids=None, images: int | None = None) -> list[Instance]:
     """The GT instances of one scene (of `obj_ids` when given; of the first `images` images when given)."""
     width, height = image_size(root, scene)
-    default_scale = float(read_camera(root).get("depth_scale", 1.0))
+    camera = read_camera(root)
     gt_path, rfa_path = scene.dir / "scene_gt.json", scene.dir / "scene_rfa.json"
     out = []
     for im_id in sorted(scene.gt)[:images]:
@@ -333,7 +334,7 @@ def scene_instances(root, scene: Scene, obj_ids=None, images: int | None = None)
         infos, rfas = scene.gt_info.get(im_id, []), scene.rfa.get(im_id, [])
         if scene.rfa and len(rfas) != len(gts):
             raise InputError(rfa_path, f"image {im_id}: {len(rfas)} entries, scene_gt.json has {len(gts)}")
-        scale = float(scene.camera[im_id].get("depth_scale", default_scale))
+        scale = depth_scale(scene, im_id, camera)
         for k, g in enumerate(gts):
             where = f"image {im_id} instance {k}"
             obj_id = int(require(g, "obj_id", gt_path, where))

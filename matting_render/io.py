@@ -65,6 +65,22 @@ def read_json(path):
         raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
 
 
+def read_yaml(path, what: str = "file"):
+    """The YAML document of file `path`; a missing file ("`what` not found") or invalid YAML (with its line) is an
+    InputError."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, f"{what} not found")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark else ""
+        raise InputError(path, f"not valid YAML{where}") from None
+
+
 # ----------------------------------------------------------------------------------------------------- EXR
 def write_exr(path, channels: dict[str, np.ndarray]) -> None:
     """Write float32 channels (each HxW) to a ZIP-compressed scanline EXR, atomically.

@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Iterable
-from pathlib import Path
 from typing import Any
 
 from .errors import InputError
@@ -102,15 +101,7 @@ def section(path, where: str, data, cls, convert: dict[str, Callable[[str, Any],
 
 
 def read_yaml(path) -> Any:
-    """The YAML document of file `path`; a missing file or invalid YAML (with its line) is an InputError."""
-    import yaml
+    """A config file's YAML document (io.read_yaml: a missing file or invalid YAML is an InputError)."""
+    from .io import read_yaml as read
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "config file not found")
-    try:
-        return yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark else ""
-        raise InputError(path, f"not valid YAML{where}") from None
+    return read(path, "config file")

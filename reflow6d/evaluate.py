@@ -149,8 +149,7 @@ def _read_depth(scene: bop.Scene, im_id: int, camera: dict) -> np.ndarray | None
     p = bop.image_path(scene.dir, "depth", im_id)
     if not p.is_file():
         return None
-    scale = scene.camera[im_id].get("depth_scale", camera.get("depth_scale", 1.0))
-    return read_image(p, rgb=False).astype(np.float64) * float(scale)
+    return read_image(p, rgb=False).astype(np.float64) * bop.depth_scale(scene, im_id, camera)
 
 
 def _image_view(scene: bop.Scene, im_id: int, im_targets: dict, camera: dict, width: int | None,
