@@ -41,6 +41,10 @@ class LazyGroup(click.Group):
         except InputError as e:
             click.echo(f"error: {e}", err=True)
             sys.exit(2)
+        except OSError as e:   # read-only folder, full disk, ...: the file and the system's reason, one line
+            where = e.filename or "?"
+            click.echo(f"error: {where}: {e.strerror or e}", err=True)
+            sys.exit(2)
 
 
 def make_group(lazy: dict[str, str], help: str) -> click.Group:

@@ -7,7 +7,8 @@ with the composite of the dataset's matte: PSNR and SSIM inside the object's box
 """
 from __future__ import annotations
 
-import tempfile
+import contextlib
+import shutil
 from pathlib import Path
 
 import click
@@ -161,14 +162,19 @@ def validate(dataset, background, max_instances: int | None = None, rho_samples:
     dataset = Path(dataset)
     insts = dataset_instances(dataset)[:max_instances]
     B = load_background(background, insts[0].width, insts[0].height)
-    with tempfile.TemporaryDirectory(prefix="mr_validate_") as tmp:
-        tmp = Path(tmp)
+    tmp = dataset / ".work" / "validate"   # scratch inside the dataset (as render's): a kill leaves no /tmp litter
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
         bg8 = (np.clip(B, 0, 1) * 255 + 0.5).astype(np.uint8)   # the screen shows these values exactly
         write_png(tmp / "background.png", bg8)
         views = [calibration_view(dataset, inst, tmp / f"v{j}", rho_samples, tmp / "background.png")
                  for j, inst in enumerate(insts)]
-        render_calibration(views, threads=threads)
+        render_calibration(views, threads=threads, work_dir=tmp / "jobs")
         return [compare_with_render(inst, tmp / f"v{j}", to_unit_float(bg8)) for j, inst in enumerate(insts)]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            tmp.parent.rmdir()   # .work, when nothing else is in it
 
 
 @click.command("validate")

@@ -215,16 +215,34 @@ def _parse_render(P: Path, data) -> RenderConfig:
     return render
 
 
+MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
+
+
+def _named_model(o: ObjectConfig, models_dir: str | None) -> str | None:
+    """models_dir/NAME.{ply,obj,stl,off} of an object given by name only (README: files named like the objects
+    are used); two candidates are ambiguous."""
+    if not models_dir:
+        return None
+    found = [p for p in sorted(Path(models_dir).iterdir()) if p.stem == o.name and p.suffix.lower() in MESH_SUFFIXES]
+    if len(found) > 1:
+        raise InputError(Path(models_dir), f"object '{o.name}': several model files match "
+                                           f"({', '.join(p.name for p in found)}); keep one or set objects[].file")
+    return found[0].name if found else None
+
+
 def _resolve_object(o: ObjectConfig, cfg_like, cfg_path: Path) -> ObjectConfig:
     if o.file is None:
-        return o
+        named = _named_model(o, cfg_like.models_dir)
+        if named is None:
+            return o
+        o = dataclasses.replace(o, file=named)
     p = Path(o.file)
     if not p.is_absolute():
         base = Path(cfg_like.models_dir) if cfg_like.models_dir else cfg_path.parent
         p = base / p
     if not p.is_file():
         raise InputError(p, f"model file of object '{o.name}' not found")
-    if p.suffix.lower() not in (".ply", ".obj", ".stl", ".off"):
+    if p.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(p, "model must be .ply, .obj, .stl or .off")
     return dataclasses.replace(o, file=str(p.resolve()))
 

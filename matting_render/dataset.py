@@ -304,35 +304,92 @@ def _drop_unset(v):
     return v
 
 
-def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, int] = (0, 1),
-                   resume: bool = False, chunk: int | None = None, threads: int | None = None,
-                   progress: bool = True) -> dict:
-    """Render (the shard's part of) the dataset into `out`. Returns counts and timing."""
-    from tqdm import tqdm
+def check_scenes_fit(cfg: DatasetConfig, models) -> None:
+    """Sample the first image of every split before anything is written: constraints no scene can meet are a
+    config error (InputError naming the config), not a failure halfway through a render."""
+    from . import scene as sc
 
+    geoms = {m.obj_id: sc.model_geom(m.mesh) for m in models}
+    for split in cfg.splits.values():
+        if split.views > 0:
+            sc.sample_scene(cfg, geoms, split.seed, 0)
+
+
+def _prepare(cfg: DatasetConfig, out: Path, resume: bool) -> list:
+    """Everything that can refuse the job, before the first write; then models, fingerprint and camera."""
     from . import models as mdl
     from .io import read_json, write_json
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     fp_path = out / "render_config.json"
     fp = config_fingerprint(cfg)
     if fp_path.is_file() and resume and _drop_unset(read_json(fp_path)) != fp:
         raise InputError(cfg.path, f"{out} was rendered with a different config; use another --out "
                                    "(or rerun without --resume to start over)")
-    models = mdl.write_models(cfg, out)   # validates every mesh before anything else is written
+    models = mdl.build_models(cfg)        # validates every mesh
+    check_scenes_fit(cfg, models)
+    out.mkdir(parents=True, exist_ok=True)
+    mdl.write_models(cfg, out, models)
     write_json(fp_path, fp)
     bop.write_camera(out, camera_json(cfg))
     _clean_temp_files(out, cfg.splits)
+    return models
 
-    tasks = plan(cfg, shard)
-    for t in tasks:  # scratch of this shard's images left by a killed run (other shards' stay untouched)
+
+def _undo_failed_run(out: Path, tasks: list[Task], was: str) -> None:
+    """After a failure (full disk, Ctrl-C, a Blender error): drop this run's scratch. A folder that was new or
+    empty before the run (`was`: "new", "empty" or "used") and holds no finished image and no other shard's
+    scratch is emptied (and removed if new); finished images stay for --resume."""
+    for t in tasks:
         shutil.rmtree(work_dir(out, t), ignore_errors=True)
-    if resume:
-        tasks = [t for t in tasks if not part_path(out, t).is_file()]
-    else:
-        for t in tasks:
-            part_path(out, t).unlink(missing_ok=True)
+    work = out / ".work"
+    if work.is_dir() and not any(work.iterdir()):
+        work.rmdir()
+    if was == "used" or not out.is_dir() or work.exists() or any(out.glob("*/*/.parts/*.json")):
+        return
+    for p in list(out.iterdir()):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    if was == "new":
+        with contextlib.suppress(OSError):
+            out.rmdir()
+
+
+def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, int] = (0, 1),
+                   resume: bool = False, chunk: int | None = None, threads: int | None = None,
+                   progress: bool = True) -> dict:
+    """Render (the shard's part of) the dataset into `out`. Returns counts and timing."""
+    out = Path(out)
+    was = "new" if not out.exists() else "empty" if out.is_dir() and not any(out.iterdir()) else "used"
+    tasks = plan(cfg, shard)
+    try:
+        models = _prepare(cfg, out, resume)
+        for t in tasks:  # scratch of this shard's images left by a killed run (other shards' stay untouched)
+            shutil.rmtree(work_dir(out, t), ignore_errors=True)
+        if resume:
+            tasks = [t for t in tasks if not part_path(out, t).is_file()]
+        else:
+            for t in tasks:
+                part_path(out, t).unlink(missing_ok=True)
+        seconds = _render_tasks(cfg, out, models, tasks, workers, chunk, threads, progress)
+        counts = write_scene_jsons(out, cfg)
+    except BaseException as e:
+        _undo_failed_run(out, tasks, was)
+        if isinstance(e, OSError):    # full disk, read-only folder: one line naming the file (or the dataset)
+            raise InputError(e.filename or out, e.strerror or str(e)) from None
+        raise
+    work = out / ".work"
+    if work.is_dir() and not any(work.iterdir()):
+        work.rmdir()
+    return {"rendered": len(tasks), "seconds": seconds, "images": counts}
+
+
+def _render_tasks(cfg, out: Path, models, tasks: list[Task], workers: int, chunk: int | None,
+                  threads: int | None, progress: bool) -> float:
+    """Render `tasks` in chunks on `workers` threads (one Blender process each); returns the seconds taken."""
+    from tqdm import tqdm
+
     cpus = os.cpu_count() or 1
     threads = threads if threads is not None else max(1, cpus // max(1, workers))
     if chunk is None:
@@ -352,12 +409,7 @@ def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, 
             raise
         finally:
             bar.close()
-    seconds = time.perf_counter() - t0
-    counts = write_scene_jsons(out, cfg)
-    work = out / ".work"
-    if work.is_dir() and not any(work.iterdir()):
-        work.rmdir()
-    return {"rendered": len(tasks), "seconds": seconds, "images": counts}
+    return time.perf_counter() - t0
 
 
 def parse_shard(value: str) -> tuple[int, int]:

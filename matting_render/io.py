@@ -44,9 +44,11 @@ def atomic_target(path):
         yield Path(tmp)
         os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.filename in (None, tmp):   # name the file the user asked for
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from None
         raise
 
 
@@ -161,9 +163,11 @@ def write_png(path, img: np.ndarray, rgb: bool = True) -> None:
     img = np.asarray(img)
     if img.ndim == 3 and rgb:
         img = img[..., ::-1]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))   # encode in memory: a full disk is an OSError
+    if not ok:
+        raise InputError(path, f"OpenCV cannot encode a {img.dtype} image of shape {img.shape} as PNG")
     with atomic_target(path) as tmp:
-        if not cv2.imwrite(str(tmp), np.ascontiguousarray(img)):
-            raise OSError(f"{path}: OpenCV could not write the PNG")
+        tmp.write_bytes(buf.tobytes())
 
 
 def read_image(path, rgb: bool = True) -> np.ndarray:

@@ -266,11 +266,12 @@ def model_info(m: Model) -> dict:
     return info
 
 
-def write_models(cfg: DatasetConfig, out_dir) -> list[Model]:
-    """Write models/obj_XXXXXX.ply, models_info.json and objects.yaml under `out_dir`; return the models."""
+def write_models(cfg: DatasetConfig, out_dir, models: list[Model] | None = None) -> list[Model]:
+    """Write models/obj_XXXXXX.ply, models_info.json and objects.yaml under `out_dir` (of `models`, built from
+    `cfg` when not given); return the models."""
     from . import bop
 
-    models = build_models(cfg)
+    models = build_models(cfg) if models is None else models
     bop.write_models(out_dir, {m.obj_id: m.mesh for m in models}, {m.obj_id: model_info(m) for m in models},
                      {m.obj_id: {"name": m.name, "source": m.source, "ior": m.ior} for m in models})
     return models

@@ -15,6 +15,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -152,9 +153,19 @@ def run_blender_script(script: str, job: dict, threads: int = 0, quiet: bool = T
         if "error" in result:
             raise InputError(result["error"]["path"], result["error"]["problem"])
         if proc.returncode != 0:
-            tail = (proc.stderr or "")[-3000:] + (proc.stdout or "")[-2000:]
-            raise RuntimeError(f"Blender script {script} failed (exit {proc.returncode}):\n{tail}")
+            why = _last_line(proc.stderr or proc.stdout)
+            free = shutil.disk_usage(folder).free
+            if free < 64 * 2 ** 20:   # Blender's own message on a full disk is rarely about the disk
+                raise InputError(folder, f"no space left on the device ({free // 1024} KiB free; Blender "
+                                         f"stopped with: {why})")
+            raise InputError(BLENDER_SCRIPTS / script, f"Blender failed (exit {proc.returncode}): {why}")
         return result
+
+
+def _last_line(log: str | None) -> str:
+    """The last non-empty line of a Blender log: the exception that ended it (a full disk, a bad mesh)."""
+    lines = [ln.strip() for ln in (log or "").splitlines() if ln.strip()]
+    return lines[-1] if lines else "see Blender's output above"
 
 
 def render_calibration(views: list[MatteView], threads: int = 0, quiet: bool = True, work_dir=None) -> list[dict]:

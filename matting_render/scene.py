@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .config import DatasetConfig
+from .errors import InputError
 from .geometry import project, random_rotations
 
 
@@ -106,7 +107,8 @@ def _ray(K, u, v) -> np.ndarray:
 
 
 def sample_scene(cfg: DatasetConfig, geoms: dict[int, ModelGeom], split_seed: int, im_id: int) -> Scene:
-    """The scene of image `im_id` of the split seeded `split_seed`. Raises RuntimeError if none fits."""
+    """The scene of image `im_id` of the split seeded `split_seed`. Raises InputError (naming the config) if
+    none fits: the constraints, not the run, are at fault."""
     rng = np.random.default_rng([int(split_seed), int(im_id)])
     obj_ids = sorted(geoms)
     for _ in range(20):  # whole-image redraws
@@ -114,8 +116,11 @@ def sample_scene(cfg: DatasetConfig, geoms: dict[int, ModelGeom], split_seed: in
         if scene is not None:
             scene.im_id = int(im_id)
             return scene
-    raise RuntimeError(f"no scene fits the constraints of {cfg.path} (image {im_id}): widen distance_mm or "
-                       "lower min_visible_fraction / objects_per_image")
+    sc = cfg.scene
+    raise InputError(cfg.path, f"scene: no scene of image {im_id} fits objects_per_image {list(sc.objects_per_image)}, "
+                               f"distractors {list(sc.distractors)}, min_visible_fraction {sc.min_visible_fraction} "
+                               f"at distance_mm {list(sc.distance_mm)} in {cfg.camera.width}x{cfg.camera.height}: "
+                               "widen distance_mm or lower the others")
 
 
 @dataclass

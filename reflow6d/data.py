@@ -233,6 +233,20 @@ def region_labels(xyz: np.ndarray, mask: np.ndarray, fps: np.ndarray) -> np.ndar
 
 
 # ------------------------------------------------------------------------------------------------ the dataset
+SAMPLE_FILES = ("rgb", "mask_visib", "mask", "flow", "rho", "xyz")   # what load_frame reads
+
+
+def check_files(instances: list[bop.Instance]) -> None:
+    """Every file a sample reads, checked before the first iteration: a split without flow/ (or with one file
+    lost) is one line naming the first missing file and how many are missing, not a failure mid-training."""
+    missing = [(kind, ins.path(kind)) for ins in instances for kind in SAMPLE_FILES if not ins.path(kind).is_file()]
+    if missing:
+        kinds = sorted({k for k, _ in missing})
+        raise InputError(missing[0][1], f"file not found ({len(missing)} of the split's "
+                                        f"{len(instances) * len(SAMPLE_FILES)} sample files are missing, kinds: "
+                                        f"{', '.join(kinds)}); render the mattes with matting-render")
+
+
 class BOPMatteDataset(torch.utils.data.Dataset):
     """Crops and targets for every instance of `obj_ids` in one split of a BOP folder with mattes."""
 
@@ -244,6 +258,7 @@ class BOPMatteDataset(torch.utils.data.Dataset):
         self.mean, self.std = (np.asarray(v, np.float32) for v in normalisation)
         self.obj_ids = list(obj_ids)
         self.instances = load_instances(self.root, cfg.split, self.obj_ids, cfg.min_visib)
+        check_files(self.instances)
         self.models = object_models(self.root, self.obj_ids, cfg.n_model_points, n_regions)
         self.backgrounds = BackgroundSource(cfg.bg_folder or None)
         self._cache: dict[int, dict] = {}

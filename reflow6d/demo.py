@@ -60,7 +60,8 @@ def matte_showcase(out: Path) -> list[dict]:
                        screen_depth=700.0, rho_samples=32),
              MatteView(str(bottle), tilt.tolist(), [0, 0, 450.0], K, W, H, str(out / "frames_bottle"),
                        screen_depth=700.0, rho_samples=32)]
-    info = render_calibration(views)
+    info = render_calibration(views, work_dir=out / "jobs")   # job files beside the frames, not in /tmp
+    shutil.rmtree(out / "jobs")
     write_png(out / "wheel.png", wheel_legend(96))
     background = srgb_to_linear(procedural_background_srgb(W, H, np.random.default_rng(3)))
     rows = []

@@ -9,6 +9,7 @@ import hashlib
 import json
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +49,9 @@ def read_checkpoint(path, device="cpu", purpose: str = "") -> dict:
     import torch
 
     try:
-        return torch.load(path, map_location=device, weights_only=True)
+        with warnings.catch_warnings():   # torch warns about foreign pickles before failing on them: noise here
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # noqa: BLE001 -- truncated zip, pickle errors, foreign formats
         raise InputError(path, f"cannot read checkpoint{purpose}: truncated, damaged or not a reflow6d checkpoint "
                                f"({type(e).__name__})") from None

@@ -17,6 +17,7 @@ import functools
 import logging
 import os
 import sys
+import warnings
 from pathlib import Path
 from urllib.parse import urlparse
 
@@ -239,7 +240,9 @@ def load_backbone_checkpoint(backbone: nn.Module, path, why: str = "") -> int:
         sd = load_file(str(path))
     else:
         try:
-            sd = torch.load(path, map_location="cpu", weights_only=True)
+            with warnings.catch_warnings():   # torch warns about foreign pickles before failing on them
+                warnings.simplefilter("ignore")
+                sd = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as e:  # noqa: BLE001 -- truncated zip, pickle errors, foreign formats
             raise InputError(path, f"cannot read backbone checkpoint: not a torch state-dict file "
                                    f"({type(e).__name__})") from None

@@ -170,9 +170,11 @@ def test_killed_run_resumes_to_identical_dataset(dataset, tmp_path):
     (determinism) and no file is missing, duplicated or left half-written."""
     cfg, ref = dataset
     out = tmp_path / "again"
+    sys_tmp = tmp_path / "system_temp"   # the kill must leave nothing in the system's temp folder either
+    sys_tmp.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "matting_render.cli", "render", "--config", str(cfg), "--out",
                              str(out), "--chunk", "1"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)
+                            start_new_session=True, env=dict(os.environ, TMPDIR=str(sys_tmp)))
     deadline = time.time() + 60
     while time.time() < deadline and not list(out.glob("*/000000/.parts/[0-9]*.json")):
         time.sleep(0.05)
@@ -180,6 +182,7 @@ def test_killed_run_resumes_to_identical_dataset(dataset, tmp_path):
     proc.wait()
     done = len(list(out.glob("*/000000/.parts/[0-9]*.json")))
     assert 1 <= done < 4
+    assert not list(sys_tmp.iterdir())
     r = cli("render", "--config", cfg, "--out", out, "--resume")
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"rendered {4 - done} images" in r.stdout
