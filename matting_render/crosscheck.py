@@ -3,8 +3,9 @@
 Data flow, one instance at a time:
   `read_instance_scenes` (bop.instances + the scene_rfa.json screen, every input checked before any rendering)
   -> `mitsuba_matte` (mitsuba_render.trace_refraction: flow, valid, mask; render_rho: rho)
-  -> `compare_instance` (metrics + error maps: bop.read_matte's matte against Mitsuba's) -> `heatmap_image`
-  -> `threshold_failures`; all instances pooled by `PooledCounts` -> `pooled_metrics`.
+  -> `compare_instance` (metrics + error maps: bop.read_matte's matte against Mitsuba's; rho judged against its
+  sample noise, `rho_noise_sigma` + `RhoSums`) -> `heatmap_image` -> `threshold_failures`; all instances pooled by
+  `PooledCounts` -> `pooled_metrics`.
 `crosscheck_dataset` runs it over a dataset and returns the report dict; `crosscheck_cmd` is the
 `matting-render crosscheck` command around it (arguments, table, JSON, exit code). Variant choice:
 mitsuba_setup.py; the Mitsuba scenes and renders: mitsuba_render.py. See docs/CROSSCHECK.md.
@@ -26,7 +27,13 @@ from .errors import InputError
 from .mitsuba_render import render_rho, trace_refraction
 from .mitsuba_setup import libllvm_in_use, select_variant
 
-DEFAULT_THRESHOLDS = {"max_median_epe": 0.25, "max_p95_epe": 1.0, "min_mask_iou": 0.99, "max_rho_mae": 0.02}
+# rho is judged by its bias and by an MAE against the sample noise of both renders (docs/CROSSCHECK.md, "rho");
+# max_rho_mae is an optional absolute cap on the MAE of all pixels (None: off).
+DEFAULT_THRESHOLDS = {"max_median_epe": 0.25, "max_p95_epe": 1.0, "min_mask_iou": 0.99, "max_rho_bias": 0.005,
+                      "rho_mae_margin": 0.25, "rho_mae_tolerance": 0.001, "max_rho_outliers": 0.1,
+                      "max_rho_mae": None}
+RHO_OUTLIER_Z = 6.0       # |delta rho| / sigma above this is no sample noise (p ~ 2e-9 for Gaussian noise)
+BIAS_SIGMAS = 3.0         # the bias limit widens by this many of the bias' own noise std (tiny instances)
 
 
 # ----------------------------------------------------------------------------------------------- dataset
@@ -40,10 +47,12 @@ class InstanceScene:
     screen_depth_mm: float
     ior: float
     margin_px: float | None          # the Gray code's margin (code.margin); None: no limit on the screen
+    rho_samples: int | None = None   # Cycles samples of the dataset's rho (renderer.rho_samples); None: unrecorded
 
 
 def instance_scene(dataset, inst: bop.Instance) -> InstanceScene:
-    """The instance with its screen (screen_depth_mm, ior, code.margin) from its scene_rfa.json entry."""
+    """The instance with its screen (screen_depth_mm, ior, code.margin) and the sample count of its rho
+    (renderer.rho_samples) from its scene_rfa.json entry."""
     path = inst.json_path("scene_rfa")
     where = f"image {inst.im_id} instance {inst.gt_index}"
     if not inst.rfa:
@@ -51,10 +60,13 @@ def instance_scene(dataset, inst: bop.Instance) -> InstanceScene:
                          if path.is_file() else "file not found (the cross-check needs each instance's "
                          "screen_depth_mm and ior)")
     code = inst.rfa.get("code") or {}
+    n = (inst.rfa.get("renderer") or {}).get("rho_samples")
+    if n is not None and (not isinstance(n, int) or isinstance(n, bool) or n < 1):
+        raise InputError(path, f"{where}: renderer.rho_samples must be a positive integer, got {n!r}")
     return InstanceScene(inst, bop.model_path(dataset, inst.obj_id),
                          float(bop.require(inst.rfa, "screen_depth_mm", path, where)),
                          float(bop.require(inst.rfa, "ior", path, where)),
-                         float(code["margin"]) if "margin" in code else None)
+                         float(code["margin"]) if "margin" in code else None, n)
 
 
 def read_instance_scenes(dataset, split: str | None = None, views: int | None = None) -> list[InstanceScene]:
@@ -100,56 +112,121 @@ def mitsuba_matte(scene: InstanceScene, ds: Matte, *, rho_spp: int, max_depth: i
     return Matte(flow, valid, rho, mask), t1 - t0, t2 - t1
 
 
+# ----------------------------------------------------------------------------------------------- rho statistics
+def rho_noise_sigma(rho_ds, rho_mi, n_ds: int, n_mi: int) -> np.ndarray:
+    """Per-pixel std of rho_ds - rho_mi if both were sample noise alone: s * sqrt(1/n_ds + 1/n_mi).
+
+    Every sample of either renderer's rho is 0 or 1 (a Fresnel-sampled specular path of weight 1 reaches the white
+    screen or not), so a pixel's rho is a mean of n Bernoulli draws with per-sample std s = sqrt(r (1 - r)); r is
+    the pixel's rho, estimated by the two renders' sample-weighted mean. See docs/CROSSCHECK.md, "rho"."""
+    a, b = np.asarray(rho_ds, np.float64), np.asarray(rho_mi, np.float64)
+    r = np.clip((n_ds * a + n_mi * b) / (n_ds + n_mi), 0.0, 1.0)
+    return np.sqrt(r * (1.0 - r) * (1.0 / n_ds + 1.0 / n_mi))
+
+
+@dataclass
+class RhoSums:
+    """Sums over the compared pixels (both masks) of d = rho_dataset - rho_mitsuba and of its noise sigma
+    (rho_noise_sigma); `metrics` turns them into the rho numbers. Summed instance by instance for the pooled ones."""
+
+    n: int = 0
+    abs_sum: float = 0.0          # |d|
+    signed_sum: float = 0.0       # d
+    var_sum: float = 0.0          # sigma^2: the bias' own noise
+    outliers: int = 0             # |d| > RHO_OUTLIER_Z sigma: a sub-pixel geometric difference, not noise
+    abs_in: float = 0.0           # |d| and sigma over the others (inliers)
+    sigma_in: float = 0.0
+
+    def add(self, d: np.ndarray, sigma: np.ndarray) -> None:
+        out = np.abs(d) > RHO_OUTLIER_Z * sigma + 1e-4        # 1e-4: float round-off where sigma is 0
+        self.n += int(d.size)
+        self.abs_sum += float(np.abs(d).sum())
+        self.signed_sum += float(d.sum())
+        self.var_sum += float((sigma ** 2).sum())
+        self.outliers += int(out.sum())
+        self.abs_in += float(np.abs(d[~out]).sum())
+        self.sigma_in += float(sigma[~out].sum())
+
+    def merge(self, other: RhoSums) -> None:
+        for k, v in vars(other).items():
+            setattr(self, k, getattr(self, k) + v)
+
+    def metrics(self) -> dict:
+        n, n_in = self.n, self.n - self.outliers
+        return {"rho_px": n,
+                "rho_mae": self.abs_sum / n if n else None,
+                "rho_bias": self.signed_sum / n if n else None,
+                "rho_bias_sigma": float(np.sqrt(self.var_sum)) / n if n else None,
+                "rho_mae_inliers": self.abs_in / n_in if n_in else None,
+                # E|d| = sigma sqrt(2/pi) for Gaussian d
+                "rho_mae_expected": float(np.sqrt(2.0 / np.pi)) * self.sigma_in / n_in if n_in else None,
+                "rho_outlier_frac": self.outliers / n if n else None}
+
+
 # ----------------------------------------------------------------------------------------------- comparison
-def compare_instance(flow_ds, valid_ds, mask_ds, rho_ds, flow_mi, valid_mi, mask_mi, rho_mi) -> tuple[dict, dict]:
+def _epe_stats(e: np.ndarray) -> dict:
+    """Statistics of the EPE of the compared pixels."""
+    return {"compared_px": int(e.size),
+            "epe_median": float(np.median(e)) if e.size else None,
+            "epe_p95": float(np.percentile(e, 95)) if e.size else None,
+            "epe_max": float(e.max()) if e.size else None,
+            "frac_epe_lt_0.5": float((e < 0.5).mean()) if e.size else None,
+            "frac_epe_lt_1": float((e < 1.0).mean()) if e.size else None}
+
+
+def compare_instance(flow_ds, valid_ds, mask_ds, rho_ds, flow_mi, valid_mi, mask_mi, rho_mi, *,
+                     rho_samples: tuple[int, int]) -> tuple[dict, dict]:
     """Metrics of the dataset's matte against Mitsuba's, and the error maps behind them.
 
-    Flow is compared where both masks and both valid flags are set; rho inside both masks; validity agreement
-    over the union of the masks (so datasets that mark the background valid or not compare alike).
+    Flow is compared where both masks and both valid flags are set; rho inside both masks, against the noise of
+    (dataset, Mitsuba) `rho_samples` samples per pixel; validity agreement over the union of the masks (so
+    datasets that mark the background valid or not compare alike).
     """
     mask_ds, mask_mi = np.asarray(mask_ds, bool), np.asarray(mask_mi, bool)
     both_mask, union = mask_ds & mask_mi, mask_ds | mask_mi
     both = both_mask & np.asarray(valid_ds, bool) & np.asarray(valid_mi, bool)
     epe_map = np.linalg.norm(np.asarray(flow_ds, np.float64) - flow_mi, axis=-1)
-    rho_err = np.abs(np.asarray(rho_ds, np.float64) - rho_mi)
-    e = epe_map[both]
+    rho_d = np.asarray(rho_ds, np.float64) - rho_mi
+    rho = RhoSums()
+    rho.add(rho_d[both_mask], rho_noise_sigma(rho_ds, rho_mi, *rho_samples)[both_mask])
     m = {
         "mask_px_dataset": int(mask_ds.sum()), "mask_px_mitsuba": int(mask_mi.sum()),
-        "compared_px": int(e.size),
-        "epe_median": float(np.median(e)) if e.size else None,
-        "epe_p95": float(np.percentile(e, 95)) if e.size else None,
-        "epe_max": float(e.max()) if e.size else None,
-        "frac_epe_lt_0.5": float((e < 0.5).mean()) if e.size else None,
-        "frac_epe_lt_1": float((e < 1.0).mean()) if e.size else None,
+        **_epe_stats(epe_map[both]),
         "mask_iou": float(both_mask.sum() / union.sum()) if union.any() else 1.0,
         "valid_agreement": float((np.asarray(valid_ds, bool) == np.asarray(valid_mi, bool))[union].mean())
         if union.any() else 1.0,
-        "rho_mae": float(rho_err[both_mask].mean()) if both_mask.any() else None,
-        # mean signed difference: tells a biased renderer from sample noise (which the MAE also holds)
-        "rho_bias": float((np.asarray(rho_ds, np.float64) - rho_mi)[both_mask].mean()) if both_mask.any() else None,
+        **rho.metrics(),
     }
-    maps = {"epe": np.where(both, epe_map, np.nan), "rho_err": np.where(both_mask, rho_err, np.nan),
-            "mask_ds": mask_ds, "mask_mi": mask_mi}
+    maps = {"epe": np.where(both, epe_map, np.nan), "rho_err": np.where(both_mask, np.abs(rho_d), np.nan),
+            "mask_ds": mask_ds, "mask_mi": mask_mi, "rho": rho}
     return m, maps
 
 
 def pooled_metrics(per_instance: list[dict], epes: list[np.ndarray], inter: int, union: int,
-                   valid_same: int, rho_sum: float, rho_n: int,
-                   rho_signed: float = 0.0) -> dict:
-    """Dataset-wide numbers: EPE statistics of all compared pixels pooled, IoU and rho MAE over all pixels."""
+                   valid_same: int, rho: RhoSums | None = None) -> dict:
+    """Dataset-wide numbers: EPE statistics of all compared pixels pooled, IoU and the rho numbers over all pixels."""
     e = np.concatenate(epes) if epes else np.zeros(0)
-    return {
-        "instances": len(per_instance), "compared_px": int(e.size),
-        "epe_median": float(np.median(e)) if e.size else None,
-        "epe_p95": float(np.percentile(e, 95)) if e.size else None,
-        "epe_max": float(e.max()) if e.size else None,
-        "frac_epe_lt_0.5": float((e < 0.5).mean()) if e.size else None,
-        "frac_epe_lt_1": float((e < 1.0).mean()) if e.size else None,
-        "mask_iou": float(inter / union) if union else 1.0,
-        "valid_agreement": float(valid_same / union) if union else 1.0,
-        "rho_mae": float(rho_sum / rho_n) if rho_n else None,
-        "rho_bias": float(rho_signed / rho_n) if rho_n else None,
-    }
+    return {"instances": len(per_instance), **_epe_stats(e),
+            "mask_iou": float(inter / union) if union else 1.0,
+            "valid_agreement": float(valid_same / union) if union else 1.0,
+            **(rho or RhoSums()).metrics()}
+
+
+def _rho_failures(m: dict, th: dict) -> list[str]:
+    """The bias and the noise-consistent MAE (docs/CROSSCHECK.md, "rho"); [] when rho was not measured."""
+    fails = []
+    bias, lim = m.get("rho_bias"), th.get("max_rho_bias")
+    if bias is not None and lim is not None:
+        lim_b = lim + BIAS_SIGMAS * m["rho_bias_sigma"]
+        if abs(bias) > lim_b:
+            fails.append(f"rho_bias {bias:+.4f} beyond +-{lim_b:.4f}")
+    mae, exp = m.get("rho_mae_inliers"), m.get("rho_mae_expected")
+    margin, tol = th.get("rho_mae_margin"), th.get("rho_mae_tolerance")
+    if mae is not None and exp is not None and margin is not None:
+        lim_m = exp * (1.0 + margin) + (tol or 0.0)
+        if mae > lim_m:
+            fails.append(f"rho_mae_inliers {mae:.4f} > {lim_m:.4f} (noise {exp:.4f})")
+    return fails
 
 
 def threshold_failures(m: dict, th: dict) -> list[str]:
@@ -157,7 +234,8 @@ def threshold_failures(m: dict, th: dict) -> list[str]:
     fails = []
     visible = m.get("mask_px_dataset", 1) + m.get("mask_px_mitsuba", 1) > 0
     checks = [("epe_median", "max_median_epe", False), ("epe_p95", "max_p95_epe", False),
-              ("mask_iou", "min_mask_iou", True), ("rho_mae", "max_rho_mae", False)]
+              ("mask_iou", "min_mask_iou", True), ("rho_outlier_frac", "max_rho_outliers", False),
+              ("rho_mae", "max_rho_mae", False), ("rho_bias", "max_rho_bias", None)]
     for key, tkey, is_min in checks:
         val, lim = m.get(key), th.get(tkey)
         if lim is None:
@@ -165,9 +243,9 @@ def threshold_failures(m: dict, th: dict) -> list[str]:
         if val is None:
             if visible:
                 fails.append(f"{key} n/a")
-        elif (val < lim) if is_min else (val > lim):
+        elif is_min is not None and ((val < lim) if is_min else (val > lim)):
             fails.append(f"{key} {val:.4g} {'<' if is_min else '>'} {lim:g}")
-    return fails
+    return fails + _rho_failures(m, th)
 
 
 def heatmap_image(maps: dict, epe_scale: float = 2.0, rho_scale: float = 0.1) -> np.ndarray:
@@ -208,9 +286,7 @@ class PooledCounts:
     inter: int = 0                                            # mask intersection and union, pixels
     union: int = 0
     valid_same: int = 0                                       # pixels of the union where the valid flags agree
-    rho_sum: float = 0.0                                      # |delta rho| and delta rho inside both masks
-    rho_n: int = 0
-    rho_signed: float = 0.0
+    rho: RhoSums = field(default_factory=RhoSums)             # delta rho inside both masks
 
     def add(self, maps: dict, ds: Matte, mi: Matte, with_rho: bool) -> None:
         """One instance's error maps (compare_instance) and the two mattes they came from."""
@@ -220,55 +296,75 @@ class PooledCounts:
         self.union += int(u.sum())
         self.valid_same += int((ds.valid == mi.valid)[u].sum())
         if with_rho:
-            r = maps["rho_err"][np.isfinite(maps["rho_err"])]
-            self.rho_sum, self.rho_n = self.rho_sum + float(r.sum()), self.rho_n + r.size
-            self.rho_signed += float((ds.rho - mi.rho)[maps["mask_ds"] & maps["mask_mi"]].sum())
+            self.rho.merge(maps["rho"])
 
     def metrics(self, per_instance: list[dict]) -> dict:
-        return pooled_metrics(per_instance, self.epes, self.inter, self.union, self.valid_same, self.rho_sum,
-                              self.rho_n, self.rho_signed)
+        return pooled_metrics(per_instance, self.epes, self.inter, self.union, self.valid_same, self.rho)
 
 
 # ----------------------------------------------------------------------------------------------- dataset check
+RHO_KEYS = ("max_rho_bias", "rho_mae_margin", "rho_mae_tolerance", "max_rho_outliers", "max_rho_mae")
+RHO_METRICS = ("rho_px", "rho_mae", "rho_bias", "rho_bias_sigma", "rho_mae_inliers", "rho_mae_expected",
+               "rho_outlier_frac")
+
+
 def check_instance(scene: InstanceScene, heatmap_dir: Path, thresholds: dict, scope: str, *, rho_spp: int,
-                   max_depth: int, tir: str, seed: int, variant: str) -> tuple[dict, dict, Matte, Matte]:
+                   rho_samples: int | None, max_depth: int, tir: str, seed: int,
+                   variant: str) -> tuple[dict, dict, Matte, Matte]:
     """Rebuild one instance in Mitsuba, compare, write its heatmap: (report row, error maps, dataset matte,
-    Mitsuba matte). The row's `failures` are the thresholds it fails (none checked with scope "overall")."""
+    Mitsuba matte). rho_samples: the dataset's rho samples (None: the instance's record). The row's `failures`
+    are the thresholds it fails (none checked with scope "overall")."""
     from . import io
 
     inst = scene.inst
     ds = bop.read_matte(inst)
     mi, trace_s, rho_s = mitsuba_matte(scene, ds, rho_spp=rho_spp, max_depth=max_depth,
                                        tir_reflects=tir == "reflect", seed=seed, variant=variant)
-    m, maps = compare_instance(ds.flow, ds.valid, ds.mask, ds.rho, mi.flow, mi.valid, mi.mask, mi.rho)
+    n_ds = rho_samples or scene.rho_samples or 1
+    m, maps = compare_instance(ds.flow, ds.valid, ds.mask, ds.rho, mi.flow, mi.valid, mi.mask, mi.rho,
+                               rho_samples=(n_ds, max(rho_spp, 1)))
     if rho_spp <= 0:
-        m["rho_mae"] = m["rho_bias"] = None
+        m.update(dict.fromkeys(RHO_METRICS))
     fails = threshold_failures(m, thresholds) if scope == "instance" else []
     heat = heatmap_dir / f"{inst.name.replace('/', '_')}.png"
     io.write_png(heat, heatmap_image(maps))
     row = dict(m, instance=inst.name, obj_id=inst.obj_id, ior=scene.ior, screen_depth_mm=scene.screen_depth_mm,
-               trace_s=round(trace_s, 3), rho_s=round(rho_s, 3), heatmap=str(heat), failures=fails,
-               passed=not fails)
+               rho_samples_dataset=n_ds if rho_spp > 0 else None, trace_s=round(trace_s, 3), rho_s=round(rho_s, 3),
+               heatmap=str(heat), failures=fails, passed=not fails)
     return row, maps, ds, mi
+
+
+def _require_rho_samples(scenes: list[InstanceScene]) -> None:
+    """The rho check needs the dataset's sample count: refuse, before rendering, an instance that lacks it."""
+    for s in scenes:
+        if s.rho_samples is None:
+            raise InputError(s.inst.json_path("scene_rfa"), f"image {s.inst.im_id} instance {s.inst.gt_index}: "
+                             "no renderer.rho_samples (the rho check judges rho against the noise of its sample "
+                             "count); give --dataset-rho-samples N, or --rho-spp 0 to skip rho")
 
 
 def crosscheck_dataset(dataset, heatmap_dir, split: str | None = None, views: int | None = None,
                        thresholds: dict | None = None, scope: str = "instance", rho_spp: int = 1024,
-                       max_depth: int = 16, tir: str = "reflect", variant: str = "auto", seed: int = 0,
-                       log: Callable[[str], None] | None = click.echo, progress: bool = True) -> dict:
+                       max_depth: int = 16, tir: str = "stop", variant: str = "auto", seed: int = 0,
+                       log: Callable[[str], None] | None = click.echo, progress: bool = True,
+                       rho_samples: int | None = None) -> dict:
     """Cross-check every instance of `dataset` (or of one split; the first `views` images of each split): the
-    report dict the command writes as JSON (format crosscheck/1), with per-instance rows and the pooled numbers.
+    report dict the command writes as JSON (format crosscheck/2), with per-instance rows and the pooled numbers.
 
     thresholds: DEFAULT_THRESHOLDS' keys (missing ones take the default; None skips one; rho is not judged with
     rho_spp <= 0). scope "instance": every instance and the pooled numbers must pass; "overall": the pooled ones.
-    tir "reflect" or "stop" (Cycles' Refraction BSDF). Heatmaps go to `heatmap_dir`; `log` gets the start line.
+    tir "stop" (as Cycles' Refraction BSDF: the matte marks those pixels invalid) or "reflect". rho_samples: the
+    samples of the dataset's rho (default: each instance's scene_rfa.json renderer.rho_samples). Heatmaps go to
+    `heatmap_dir`; `log` gets the start line.
     """
     from tqdm import tqdm
 
     th = {k: (thresholds or {}).get(k, v) for k, v in DEFAULT_THRESHOLDS.items()}
     if rho_spp <= 0:
-        th["max_rho_mae"] = None
+        th.update(dict.fromkeys(RHO_KEYS))
     scenes = read_instance_scenes(dataset, split, views)
+    if rho_spp > 0 and rho_samples is None:
+        _require_rho_samples(scenes)
     used = select_variant(variant)
     if log is not None:
         log(f"crosscheck: {len(scenes)} instances, Mitsuba variant {used}"
@@ -276,13 +372,15 @@ def crosscheck_dataset(dataset, heatmap_dir, split: str | None = None, views: in
     rows, pool = [], PooledCounts()
     for scene in tqdm(scenes, desc="crosscheck", unit="inst", file=sys.stderr, disable=not progress):
         row, maps, ds, mi = check_instance(scene, Path(heatmap_dir), th, scope, rho_spp=rho_spp,
-                                           max_depth=max_depth, tir=tir, seed=seed, variant=used)
+                                           rho_samples=rho_samples, max_depth=max_depth, tir=tir, seed=seed,
+                                           variant=used)
         rows.append(row)
         pool.add(maps, ds, mi, with_rho=rho_spp > 0)
     overall = pool.metrics(rows)
     overall_fails = threshold_failures(overall, th)
-    return {"format": "crosscheck/1", "dataset": str(dataset), "variant": used, "libllvm": libllvm_in_use(used),
-            "rho_spp": rho_spp, "max_depth": max_depth, "tir": tir, "scope": scope, "thresholds": th,
+    return {"format": "crosscheck/2", "dataset": str(dataset), "variant": used, "libllvm": libllvm_in_use(used),
+            "rho_spp": rho_spp, "rho_samples_dataset": rho_samples, "rho_outlier_z": RHO_OUTLIER_Z,
+            "max_depth": max_depth, "tir": tir, "scope": scope, "thresholds": th,
             "passed": not overall_fails and all(r["passed"] for r in rows),
             "overall": dict(overall, failures=overall_fails), "instances": rows}
 
@@ -295,12 +393,14 @@ def _fmt(v, spec=".3f"):
 def _row(name, m, status):
     return (f"{name:<34} {m['compared_px']:>7} {_fmt(m['epe_median']):>7} {_fmt(m['epe_p95']):>7} "
             f"{_fmt(m['epe_max'], '.2f'):>7} {_fmt(m['frac_epe_lt_0.5']):>6} {_fmt(m['frac_epe_lt_1']):>6} "
-            f"{_fmt(m['mask_iou'], '.4f'):>7} {_fmt(m['valid_agreement']):>6} {_fmt(m['rho_mae'], '.4f'):>7} "
-            f"{_fmt(m.get('rho_bias'), '+.4f'):>8}  {status}")
+            f"{_fmt(m['mask_iou'], '.4f'):>7} {_fmt(m['valid_agreement']):>6} "
+            f"{_fmt(m.get('rho_mae_inliers'), '.4f'):>7} {_fmt(m.get('rho_mae_expected'), '.4f'):>7} "
+            f"{_fmt(m.get('rho_bias'), '+.4f'):>8} {_fmt(m.get('rho_outlier_frac'), '.4f'):>7}  {status}")
 
 
+# rhoMAE: the inliers' MAE (judged against rhoExp, the MAE of sample noise alone); rhoOut: the outlier fraction
 HEADER = (f"{'instance':<34} {'px':>7} {'med':>7} {'p95':>7} {'max':>7} {'<0.5':>6} {'<1':>6} "
-          f"{'IoU':>7} {'valid':>6} {'rhoMAE':>7} {'rhoBias':>8}  status")
+          f"{'IoU':>7} {'valid':>6} {'rhoMAE':>7} {'rhoExp':>7} {'rhoBias':>8} {'rhoOut':>7}  status")
 
 
 def report_table(rep: dict) -> str:
@@ -325,20 +425,32 @@ def report_table(rep: dict) -> str:
               help="Fail when the 95th percentile flow EPE in px is above this.")
 @click.option("--min-mask-iou", type=float, default=DEFAULT_THRESHOLDS["min_mask_iou"], show_default=True,
               help="Fail when the mask IoU is below this.")
-@click.option("--max-rho-mae", type=float, default=DEFAULT_THRESHOLDS["max_rho_mae"], show_default=True,
-              help="Fail when the rho mean absolute error inside the mask is above this.")
+@click.option("--max-rho-bias", type=float, default=DEFAULT_THRESHOLDS["max_rho_bias"], show_default=True,
+              help="Fail when |mean(rho_dataset - rho_mitsuba)| is above this (+ 3x its own sample noise).")
+@click.option("--rho-mae-margin", type=float, default=DEFAULT_THRESHOLDS["rho_mae_margin"], show_default=True,
+              help="Fail when the rho MAE (inliers) is above the MAE of sample noise alone x (1 + this) + "
+                   "--rho-mae-tolerance.")
+@click.option("--rho-mae-tolerance", type=float, default=DEFAULT_THRESHOLDS["rho_mae_tolerance"],
+              show_default=True, help="Absolute slack of the rho MAE check.")
+@click.option("--max-rho-outliers", type=float, default=DEFAULT_THRESHOLDS["max_rho_outliers"], show_default=True,
+              help=f"Fail when more than this fraction of the pixels differ by over {RHO_OUTLIER_Z:g} sigma of noise.")
+@click.option("--max-rho-mae", type=float, default=None,
+              help="Optional absolute cap on the rho MAE over all pixels (sample noise included) [default: off].")
+@click.option("--dataset-rho-samples", type=click.IntRange(min=1), default=None,
+              help="Samples per pixel of the dataset's rho [default: scene_rfa.json renderer.rho_samples].")
 @click.option("--scope", type=click.Choice(["instance", "overall"]), default="instance", show_default=True,
               help="Apply the thresholds to every instance and the pooled numbers, or to the pooled ones only.")
 @click.option("--rho-spp", type=int, default=1024, show_default=True,
-              help="Mitsuba samples per pixel for rho (noise of the MAE ~ 0.25/sqrt(spp)); 0 skips rho.")
+              help="Mitsuba samples per pixel for rho; 0 skips rho.")
 @click.option("--max-depth", type=int, default=16, show_default=True, help="Bounces of the refraction trace.")
-@click.option("--tir", type=click.Choice(["reflect", "stop"]), default="reflect", show_default=True,
-              help="Total internal reflection in the trace: reflect, or end the ray (invalid) as Cycles' "
-                   "Refraction BSDF does.")
+@click.option("--tir", type=click.Choice(["stop", "reflect"]), default="stop", show_default=True,
+              help="Total internal reflection in the trace: end the ray (invalid), as Cycles' Refraction BSDF "
+                   "does in the dataset's code renders, or reflect it.")
 @click.option("--variant", type=click.Choice(["auto", "llvm_ad_rgb", "scalar_rgb"]), default="auto",
               show_default=True, help="Mitsuba variant; auto = llvm_ad_rgb when a libLLVM >= 16 is found.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the rho sampler.")
-def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, min_mask_iou, max_rho_mae, scope,
+def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, min_mask_iou, max_rho_bias,
+                   rho_mae_margin, rho_mae_tolerance, max_rho_outliers, max_rho_mae, dataset_rho_samples, scope,
                    rho_spp, max_depth, tir, variant, seed):
     """Rebuild every instance of DATASET in Mitsuba 3 and compare its flow, mask and rho with the dataset's.
 
@@ -350,9 +462,11 @@ def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, m
     report = report or Path(dataset) / "crosscheck.json"
     heat_dir = report.parent / f"{report.stem}_heatmaps"
     thresholds = {"max_median_epe": max_median_epe, "max_p95_epe": max_p95_epe, "min_mask_iou": min_mask_iou,
+                  "max_rho_bias": max_rho_bias, "rho_mae_margin": rho_mae_margin,
+                  "rho_mae_tolerance": rho_mae_tolerance, "max_rho_outliers": max_rho_outliers,
                   "max_rho_mae": max_rho_mae}
-    rep = crosscheck_dataset(dataset, heat_dir, split, views, thresholds, scope, rho_spp, max_depth, tir, variant,
-                             seed)
+    rep = crosscheck_dataset(dataset, heat_dir, split, views, thresholds, scope=scope, rho_spp=rho_spp,
+                             max_depth=max_depth, tir=tir, variant=variant, seed=seed, rho_samples=dataset_rho_samples)
     click.echo(report_table(rep))
     io.write_json(report, rep)
     click.echo(f"crosscheck: wrote {report} and {len(rep['instances'])} heatmaps in {heat_dir}")

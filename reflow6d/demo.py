@@ -183,9 +183,8 @@ class Demo:
         """Mitsuba cross-check, then validation on a white screen (mask and rho only) and on a textured image
         (the single-flow model's limit)."""
         xc = self.report / "crosscheck.json"
-        # Totally reflected rays are invalid in the matte (CONVENTIONS), so Mitsuba stops them too (--tir stop).
-        self.step("crosscheck", self.mr + ["crosscheck", str(self.data), "--report", str(xc), "--tir", "stop",
-                                           "--views", "3", "--rho-spp", "4096", "--scope", "overall"],
+        # the stock judgement (per instance, rho against its sample noise); --views only bounds the time
+        self.step("crosscheck", self.mr + ["crosscheck", str(self.data), "--report", str(xc), "--views", "3"],
                   allow_fail=True, timing="crosscheck")
         if xc.exists():
             self.ctx["crosscheck"] = crosscheck_table(json.loads(xc.read_text()))
@@ -227,15 +226,19 @@ def crosscheck_table(rep: dict) -> str:
             return ""
         return "pass" if m.get("passed") else "FAIL " + "; ".join(m.get("failures", []))
 
-    rows = [[m["instance"], f(m.get("epe_median"), ".3f"), f(m.get("epe_p95"), ".3f"), f(m.get("mask_iou"), ".4f"),
-             f(m.get("rho_mae"), ".4f"), status(m)] for m in rep.get("instances", [])]
-    o = rep.get("overall", {})
-    rows.append(["**overall**", f(o.get("epe_median"), ".3f"), f(o.get("epe_p95"), ".3f"),
-                 f(o.get("mask_iou"), ".4f"), f(o.get("rho_mae"), ".4f"), "pass" if rep.get("passed") else "FAIL"])
-    return (md_table(rows, ["instance", "EPE median px", "EPE p95 px", "mask IoU", "rho MAE", ""])
+    def row(name, m, verdict):
+        return [name, f(m.get("epe_median"), ".3f"), f(m.get("epe_p95"), ".3f"), f(m.get("mask_iou"), ".4f"),
+                f(m.get("rho_bias"), "+.4f"), f(m.get("rho_mae_inliers"), ".4f"), f(m.get("rho_mae_expected"), ".4f"),
+                verdict]
+
+    rows = [row(m["instance"], m, status(m)) for m in rep.get("instances", [])]
+    rows.append(row("**overall**", rep.get("overall", {}), "pass" if rep.get("passed") else "FAIL"))
+    return (md_table(rows, ["instance", "EPE median px", "EPE p95 px", "mask IoU", "rho bias", "rho MAE",
+                            "rho MAE of the noise", ""])
             + f"\n\nMitsuba variant {rep.get('variant', '?')}, rho at {rep.get('rho_spp')} spp. Targets, judged on the "
             f"{'pooled numbers' if rep.get('scope') == 'overall' else 'instances and the pooled numbers'}: median "
-            "<= 0.25 px, p95 <= 1 px, mask IoU >= 0.99, rho MAE <= 0.02.")
+            "<= 0.25 px, p95 <= 1 px, mask IoU >= 0.99, |rho bias| <= 0.005, rho MAE within 1.25x of what the two "
+            "renders' sample counts give (docs/CROSSCHECK.md).")
 
 
 def validate_table(rep: dict) -> str:

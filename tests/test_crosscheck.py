@@ -1,17 +1,23 @@
-"""Mitsuba 3 cross-check: the tracer against the analytic sphere, and the command on a tiny sphere dataset."""
+"""Mitsuba 3 cross-check: the tracer against the analytic sphere, the command on a tiny sphere dataset and on tiny
+Blender renders (stock: passes with the defaults; deliberately wrong copies: fail), and the rho noise model."""
 from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
+import yaml
 from click.testing import CliRunner
 
 from matting_render import io
 from matting_render.analytic import sphere_refraction
 from matting_render.cli import main
+from matting_render.crosscheck import DEFAULT_THRESHOLDS, RhoSums, rho_noise_sigma, threshold_failures
 from matting_render.mitsuba_render import render_rho, trace_refraction
 from matting_render.mitsuba_setup import find_libllvm, select_variant
 
@@ -64,7 +70,7 @@ def sphere_dataset(tmp_path_factory):
             gt[str(im_id)].append({"cam_R_m2c": R.ravel().tolist(), "cam_t_m2c": list(c), "obj_id": 1})
             rfa[str(im_id)].append({"obj_id": 1, "screen_depth_mm": SCREEN, "ior": IOR,
                                     "code": {"subpixel": 4, "margin": MARGIN},
-                                    "renderer": {"engine": "analytic+mitsuba"}})
+                                    "renderer": {"engine": "analytic+mitsuba", "rho_samples": 2048}})
             flow, valid, mask = _analytic_matte(c)
             rho = render_rho(root / "models" / "obj_000001.ply", R, c, K, W, H, SCREEN, IOR, spp=2048,
                              pixels=mask, margin_px=MARGIN, seed=12345)
@@ -136,9 +142,12 @@ def test_crosscheck_passes_on_sphere_dataset(sphere_dataset, tmp_path):
     assert res.exit_code == 0, res.output
     rep = json.loads(report.read_text())
     assert rep["passed"] and rep["variant"] in ("llvm_ad_rgb", "scalar_rgb")
+    assert rep["format"] == "crosscheck/2" and rep["tir"] == "stop"
     assert len(rep["instances"]) == 3
     for r in rep["instances"]:
         assert r["epe_median"] <= 0.1 and r["mask_iou"] >= 0.99 and r["rho_mae"] <= 0.02
+        assert r["rho_samples_dataset"] == 2048 and abs(r["rho_bias"]) <= 0.005
+        assert r["rho_mae_inliers"] <= 1.25 * r["rho_mae_expected"] + 0.001
         assert r["compared_px"] > 200
         assert (tmp_path / "rep_heatmaps" / (r["instance"].replace("/", "_") + ".png")).is_file()
     assert "overall" in res.output and str(report) in res.output
@@ -212,3 +221,149 @@ def test_tir_stop_invalidates_only_tir_pixels(tmp_path):
     assert (m1 == m2).all() and m1.sum() > 300
     assert (v2 <= v1).all() and v2.sum() < v1.sum()
     assert (f1[v2] == f2[v2]).all()
+
+
+@pytest.mark.mitsuba
+def test_crosscheck_without_rho_samples_is_input_error(sphere_dataset, tmp_path):
+    """rho is judged against the noise of the dataset's sample count: without renderer.rho_samples the command
+    refuses before rendering (unless told the count, or told to skip rho)."""
+    ds = tmp_path / "ds"
+    shutil.copytree(sphere_dataset, ds)
+    p = ds / "test" / "000000" / "scene_rfa.json"
+    rfa = json.loads(p.read_text())
+    del rfa["1"][0]["renderer"]["rho_samples"]
+    p.write_text(json.dumps(rfa))
+    res = _run([ds, "--report", tmp_path / "r.json"])
+    assert res.exit_code == 2
+    assert "scene_rfa.json: image 1 instance 0: no renderer.rho_samples" in res.output
+    assert not (tmp_path / "r.json").exists()
+    assert _run([ds, "--report", tmp_path / "r.json", "--rho-spp", 256, "--dataset-rho-samples", 2048]).exit_code == 0
+
+
+# ----------------------------------------------------------------------------------------------- rho noise model
+def test_rho_noise_model_matches_binomial_sampling():
+    """Two independent renders of the same rho (Bernoulli samples, n1 and n2 per pixel): the MAE equals the
+    expected sigma sqrt(2/pi), no pixel is an outlier, the bias is within its noise; so the checks pass on noise."""
+    rng = np.random.default_rng(0)
+    rho = rng.uniform(0.02, 0.98, 20000)
+    for n1, n2 in ((16, 1024), (32, 1024), (1024, 1024)):
+        a, b = rng.binomial(n1, rho) / n1, rng.binomial(n2, rho) / n2
+        s = RhoSums()
+        s.add(a - b, rho_noise_sigma(a, b, n1, n2))
+        m = s.metrics()
+        assert 0.9 <= m["rho_mae_inliers"] / m["rho_mae_expected"] <= 1.1, (n1, m)
+        assert m["rho_outlier_frac"] < 1e-3 and abs(m["rho_bias"]) <= 3 * m["rho_bias_sigma"], (n1, m)
+        assert threshold_failures(dict(m, epe_median=0.1, epe_p95=0.2, mask_iou=1.0), DEFAULT_THRESHOLDS) == []
+        # 5 % darker: the bias check fails; 4x the noise the sample counts allow: the MAE check fails
+        s2 = RhoSums()
+        s2.add(0.95 * a - b, rho_noise_sigma(0.95 * a, b, n1, n2))
+        assert any(f.startswith("rho_bias") for f in threshold_failures(s2.metrics(), DEFAULT_THRESHOLDS))
+        s3 = RhoSums()
+        s3.add(a - b, rho_noise_sigma(a, b, 16 * n1, n2))
+        assert any(f.startswith("rho_mae_inliers") for f in threshold_failures(s3.metrics(), DEFAULT_THRESHOLDS))
+
+
+# ----------------------------------------------------------------------------------------------- Blender renders
+REPO = Path(__file__).resolve().parent.parent
+TINY_RHO_SAMPLES = 128
+
+
+def _render_tiny(tmp: Path, name: str, ior: float) -> Path:
+    """configs/demo.yaml (160x120) with one test image and few samples, rendered by Blender at `ior`."""
+    data = yaml.safe_load((REPO / "configs" / "demo.yaml").read_text())
+    data["splits"] = {"test": {"views": 1, "seed": 2}}
+    data["render"].update(ior=ior, rgb_samples=4, denoise=False, rho_samples=TINY_RHO_SAMPLES)
+    cfg = tmp / f"{name}.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    out = tmp / name
+    r = subprocess.run([sys.executable, "-m", "matting_render.cli", "render", "--config", str(cfg), "--out", str(out)],
+                       capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    return out
+
+
+@pytest.fixture(scope="module")
+def blender_datasets(tmp_path_factory):
+    """(stock render, a render at IOR 1.45 whose scene_rfa.json says 1.5)."""
+    tmp = tmp_path_factory.mktemp("xc_blender")
+    good, wrong = _render_tiny(tmp, "ior150", 1.5), _render_tiny(tmp, "ior145", 1.45)
+    p = wrong / "test" / "000000" / "scene_rfa.json"
+    rfa = json.loads(p.read_text())
+    assert {e["ior"] for v in rfa.values() for e in v} == {1.45}
+    for v in rfa.values():
+        for e in v:
+            e["ior"] = 1.5
+    p.write_text(json.dumps(rfa))
+    return good, wrong
+
+
+def _crosscheck(ds, tmp_path, *args) -> tuple[int, dict]:
+    res = _run([ds, "--report", tmp_path / "r.json", *args])
+    assert res.exit_code in (0, 1), res.output
+    return res.exit_code, json.loads((tmp_path / "r.json").read_text())
+
+
+def _failed(rep) -> list[str]:
+    return [f.split()[0] for f in rep["overall"]["failures"]]
+
+
+@pytest.mark.blender
+@pytest.mark.mitsuba
+def test_stock_blender_render_passes_with_defaults(blender_datasets, tmp_path):
+    code, rep = _crosscheck(blender_datasets[0], tmp_path)
+    assert code == 0, rep["overall"]
+    o = rep["overall"]
+    assert rep["tir"] == "stop" and rep["rho_spp"] == 1024
+    assert rep["instances"][0]["rho_samples_dataset"] == TINY_RHO_SAMPLES
+    assert o["valid_agreement"] >= 0.99 and o["epe_median"] <= 0.15 and o["mask_iou"] >= 0.99
+    assert o["rho_mae_inliers"] <= 1.25 * o["rho_mae_expected"] and abs(o["rho_bias"]) <= 0.005
+
+
+@pytest.mark.blender
+@pytest.mark.mitsuba
+def test_dimmed_rho_fails(blender_datasets, tmp_path):
+    """rho x 0.95: biased, so the bias check fails (the flow still passes)."""
+    ds = tmp_path / "ds"
+    shutil.copytree(blender_datasets[0], ds)
+    p = ds / "test" / "000000" / "rho" / "000000_000000.exr"
+    io.write_gray_exr(p, 0.95 * io.read_gray_exr(p))
+    code, rep = _crosscheck(ds, tmp_path)
+    assert code == 1 and "rho_bias" in _failed(rep), rep["overall"]
+    assert not {"epe_median", "epe_p95", "mask_iou"} & set(_failed(rep))
+    assert rep["overall"]["rho_bias"] < -0.02
+
+
+@pytest.mark.blender
+@pytest.mark.mitsuba
+def test_flow_off_by_one_pixel_fails(blender_datasets, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(blender_datasets[0], ds)
+    p = ds / "test" / "000000" / "flow" / "000000_000000.exr"
+    flow, valid = io.read_flow_exr(p)
+    io.write_flow_exr(p, np.where(valid[..., None], flow + np.array([1.0, 0.0], np.float32), flow), valid)
+    code, rep = _crosscheck(ds, tmp_path, "--rho-spp", 0)
+    assert code == 1 and {"epe_median", "epe_p95"} <= set(_failed(rep)), rep["overall"]
+    assert abs(rep["overall"]["epe_median"] - 1.0) < 0.15
+
+
+@pytest.mark.blender
+@pytest.mark.mitsuba
+def test_matte_rendered_at_another_ior_fails(blender_datasets, tmp_path):
+    """Mattes rendered at IOR 1.45 while scene_rfa.json says 1.5: less Fresnel reflection, so rho is brighter
+    than Mitsuba's at 1.5 (bias); the flow differs too, though within the flow targets on this small instance."""
+    code, rep = _crosscheck(blender_datasets[1], tmp_path)
+    assert code == 1 and "rho_bias" in _failed(rep), rep["overall"]
+    _, good = _crosscheck(blender_datasets[0], tmp_path)
+    assert rep["overall"]["epe_p95"] > 2 * good["overall"]["epe_p95"]
+    assert rep["overall"]["rho_bias"] > 0.01
+
+
+@pytest.mark.blender
+@pytest.mark.mitsuba
+def test_rho_noisier_than_recorded_fails(blender_datasets, tmp_path):
+    """The same rho said to have 32x the samples it has: its noise is far above what that count allows. (Mitsuba
+    at 4096 spp, so that its own noise does not hide the dataset's; Cycles' stratified samples are less noisy than
+    the independent ones the expected MAE assumes, so the margin is smaller than 32x suggests.)"""
+    code, rep = _crosscheck(blender_datasets[0], tmp_path, "--dataset-rho-samples", 32 * TINY_RHO_SAMPLES,
+                            "--rho-spp", 4096)
+    assert code == 1 and _failed(rep) == ["rho_mae_inliers"], rep["overall"]

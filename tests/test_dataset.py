@@ -289,15 +289,16 @@ def test_validate_matte_explains_refraction(dataset, tmp_path):
 @pytest.mark.blender
 @pytest.mark.mitsuba
 def test_crosscheck_passes_on_the_rendered_dataset(dataset, tmp_path):
-    """Mitsuba 3, from the dataset files alone, agrees with the Blender matte (issue targets)."""
+    """Mitsuba 3, from the dataset files alone, agrees with the Blender matte with the stock judgement (every
+    instance and the pooled numbers; rho by its bias and against its sample noise)."""
     _, out = dataset
-    r = subprocess.run([sys.executable, "-m", "matting_render.cli", "crosscheck", str(out), "--tir", "stop",
-                        "--rho-spp", "4096", "--scope", "overall", "--report", str(tmp_path / "xc.json")],
-                       capture_output=True, text=True, cwd=REPO)
+    r = subprocess.run([sys.executable, "-m", "matting_render.cli", "crosscheck", str(out),
+                        "--report", str(tmp_path / "xc.json")], capture_output=True, text=True, cwd=REPO)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
     rep = json.loads((tmp_path / "xc.json").read_text())
     o = rep["overall"]
-    assert o["epe_median"] <= 0.25 and o["epe_p95"] <= 1.0 and o["mask_iou"] >= 0.99 and o["rho_mae"] <= 0.02
+    assert o["epe_median"] <= 0.25 and o["epe_p95"] <= 1.0 and o["mask_iou"] >= 0.99
+    assert abs(o["rho_bias"]) <= 0.005 and o["rho_mae_inliers"] <= 1.25 * o["rho_mae_expected"] + 0.001
 
 
 @pytest.mark.blender
