@@ -1,9 +1,12 @@
 """Decode Gray-code calibration frames into the matte: refractive flow, validity, attenuation rho, mask.
 
-Per pixel and bit: bit = P > inverse(P), trusted only where |P - inverse(P)| is a large enough fraction of
-(white - black) (OpenCV structured-light practice). A pixel is valid when every bit of both axes is trusted and the
-code lies inside the code space; total internal reflection and rays that miss the screen leave white ~ black and
-so come out invalid rather than guessed.
+Per pixel and bit: bit = P > inverse(P), trusted only where |P - inverse(P)| is both a large enough fraction of
+(white - black) (OpenCV structured-light practice) and several times the pixel's noise (estimated from the frames
+themselves, or from the spread of repeated captures) in a neighbourhood where that bit is not blurred out. A pixel
+is valid when every bit of both axes is trusted, the code lies inside the code space, the pixel is not lit only
+through the blur of a brighter neighbour, and, where noise could have flipped a bit, its neighbours predict its
+code; total internal reflection and rays that miss the screen leave white ~ black and so come out invalid rather
+than guessed. Noise-free frames (renders) have a noise estimate of exactly 0: the contrast test alone decides.
 """
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ import numpy as np
 from .errors import InputError
 from .graycode import CodeSpace, gray_decode
 from .io import read_exr, read_image, read_json, to_unit_float
+from .manifest import check_manifest
 
 LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
@@ -40,6 +44,14 @@ class Matte:
 class DecodeOptions:
     min_contrast: float = 0.1   # |P - inverse(P)| / (white - black) below this: the bit is not trusted
     min_signal: float = 0.02    # white - black below this (in the frames' unit scale): the pixel sees no screen
+    # noise (sigma of P - inverse(P), per bit and pixel: bit_noise); the k values are measured in
+    # docs/RENDERING.md, "Decoding under camera noise"
+    noise_k: float = 1.5        # |P - inverse(P)| must also reach this many sigmas
+    live_k: float = 2.0         # and the bit's 7x7 RMS of P - inverse(P) this many (a blurred-out bit: about 1)
+    signal_k: float = 4.0       # white - black must reach this many sigmas
+    min_fill: float = 0.5       # white - black under this fraction of the brightest within 2 px: lit by blur only
+    sure_k: float = 6.0         # a pixel with a bit under this many sigmas must fit its neighbours (consistent)
+    max_jump: float = 2.0       # px per axis by which the neighbours' prediction may miss
 
 
 def bits_to_int(bits: np.ndarray) -> np.ndarray:
@@ -48,43 +60,152 @@ def bits_to_int(bits: np.ndarray) -> np.ndarray:
     return (bits.astype(np.int64) * weights).sum(axis=0)
 
 
-def decode_codes(pos: np.ndarray, neg: np.ndarray, signal: np.ndarray, min_contrast: float):
-    """Gray bits of one axis -> (binary code, trusted). pos/neg/signal: (bits, h, w), most significant first."""
+def decode_codes(pos: np.ndarray, neg: np.ndarray, signal: np.ndarray, min_contrast: float,
+                 noise_floor: np.ndarray | float = 0.0, live: np.ndarray | bool = True):
+    """Gray bits of one axis -> (binary code, trusted). pos/neg/signal: (bits, h, w), most significant first;
+    noise_floor: (bits, h, w) the least |pos - neg| that noise cannot fake; live: (bits, h, w) where the bit's
+    pattern stands out of the noise around the pixel at all."""
     diff = pos - neg
-    trusted = (np.abs(diff) >= min_contrast * signal).all(axis=0)
+    trusted = ((np.abs(diff) >= np.maximum(min_contrast * signal, noise_floor)) & live).all(axis=0)
     return gray_decode(bits_to_int(diff > 0)), trusted
 
 
+def capture_files(man: dict, entry, what: str) -> list[str]:
+    """File names of one frame entry ('file' of a frame, 'white', 'black'): a name, or a list of `captures` names
+    (repeated captures of the same pattern, averaged; docs/FORMATS.md)."""
+    where = man.get("_path", "manifest.json")
+    n = man.get("captures", 1)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise InputError(where, f"captures: expected an integer >= 1, got {n!r}")
+    names = [entry] if isinstance(entry, str) else entry
+    if not isinstance(names, list) or len(names) not in (1, n) or not all(isinstance(x, str) for x in names):
+        raise InputError(where, f"{what}: expected a file name or a list of {n} (captures), got {entry!r:.60}")
+    return names
+
+
+def captured(man: dict, frames: dict[str, np.ndarray], entry, what: str) -> np.ndarray:
+    """Every capture of one frame entry, stacked: (captures, h, w, 3) (a view when there is one)."""
+    names = capture_files(man, entry, what)
+    return frames[names[0]][None] if len(names) == 1 else np.stack([frames[n] for n in names])
+
+
+def box_mean(planes: np.ndarray, size: int) -> np.ndarray:
+    """Mean of each (h, w) plane over size x size pixels (of non-negative planes: never below 0)."""
+    import cv2
+
+    # cv2's running sums leave -1e-9 where a plane is all zeros: clamp, so that sqrt never gives NaN
+    return np.maximum(np.stack([cv2.blur(p, (size, size), borderType=cv2.BORDER_REFLECT) for p in planes]), 0.0)
+
+
+def bit_noise(pos: np.ndarray, neg: np.ndarray, base: np.ndarray, spread: np.ndarray | None = None,
+              size: int = 7) -> np.ndarray:
+    """Noise sigma of pos - neg per bit and pixel, (pairs, h, w) float32. pos/neg/base (white + black): (pairs, h, w).
+
+    Blur is linear, so pos + neg - base is the same for every pair of a pixel; about its median (which absorbs the
+    white/black noise all pairs share) it is pure noise, of the same variance as pos - neg. Taken per bit over
+    size x size pixels: clipping at black and white leaves a half-lit (blurred-out) bit up to 1.7 times noisier than
+    a black/white one. But at most twice the pixel's median over the bits: a camera's gamma curve adds to half-lit
+    bits a residual that is not noise. `spread`: (pairs, h, w) variance of pos + neg between repeated captures,
+    used instead."""
+    if spread is None:
+        r = pos + neg - base
+        if not r.any():   # exact frames (renders): no noise, and no median over every pixel to find that out
+            return np.zeros_like(r)
+        spread = np.square(r - np.median(r, axis=0))
+    sigma = np.sqrt(box_mean(spread.astype(np.float32), size))
+    return np.minimum(sigma, 2 * np.median(sigma, axis=0))
+
+
+def lit_directly(lum: np.ndarray, min_fill: float) -> np.ndarray:
+    """Pixels whose white - black reaches min_fill of the brightest 3x3 mean (against noise) within 2 px. Past a
+    screen edge or a totally reflecting boundary, blur lends a dark pixel its lit neighbour's code, a pixel or more
+    away; an attenuating object dims a whole region, not one pixel against its neighbours."""
+    import cv2
+
+    smooth = cv2.blur(lum.astype(np.float32), (3, 3), borderType=cv2.BORDER_REFLECT)
+    return lum >= min_fill * cv2.dilate(smooth, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REFLECT)
+
+
+def consistent(codes: dict, trusted: np.ndarray, shaky: np.ndarray, subpixel: int, max_jump: float) -> np.ndarray:
+    """Trusted pixels, less the `shaky` ones (a bit read close to the noise) whose code no trusted neighbours
+    predict to within max_jump px per axis: a misread bit throws a pixel's code far from its neighbours'. Any of:
+    a 4-neighbour's code (flat flow), the line through p+e and p+2e (one side is enough at a silhouette, where the
+    flow jumps legitimately), the midpoint of p-e and p+e. Linear predictions let steep smooth flow pass: behind a
+    glass sphere the view is inverted, and the nearest-neighbour rule alone would drop most of it. Bits read far
+    above the noise (every bit of a clean render) are not second-guessed: their flow may jump anywhere."""
+    h, w = trusted.shape
+    tol2 = 2 * max_jump * subpixel   # texels, doubled: predictions are compared at twice their value (integers)
+    pad = [np.pad(a, 2) for a in (codes["x"], codes["y"], trusted)]
+
+    def at(arr, dy, dx):
+        return arr[2 + dy:2 + dy + h, 2 + dx:2 + dx + w]
+
+    def agrees(pred2_x, pred2_y, ok):
+        return ok & (np.abs(2 * codes["x"] - pred2_x) <= tol2) & (np.abs(2 * codes["y"] - pred2_y) <= tol2)
+
+    keep = np.zeros((h, w), bool)
+    for dy, dx in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+        (x1, y1, t1), (x2, y2, t2) = ([at(a, k * dy, k * dx) for a in pad] for k in (1, 2))
+        keep |= agrees(2 * (x1 - dx * subpixel), 2 * (y1 - dy * subpixel), t1)
+        keep |= agrees(2 * (2 * x1 - x2), 2 * (2 * y1 - y2), t1 & t2)
+        if dy + dx > 0:   # p-e and p+e, once per axis
+            x0, y0, t0 = (at(a, -dy, -dx) for a in pad)
+            keep |= agrees(x0 + x1, y0 + y1, t0 & t1)
+    return trusted & (keep | ~shaky)
+
+
 def read_codes(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions()):
-    """Frames -> (code space, {"x", "y"}: texel index per roi pixel, trusted: every bit of both axes readable,
-    white - black luminance per roi pixel)."""
+    """Frames -> (code space, {"x", "y"}: texel index per roi pixel, trusted: every bit of both axes readable above
+    noise and a neighbour agrees, white - black luminance per roi pixel)."""
+    where = man.get("_path", "manifest.json")
     cs = CodeSpace.from_dict(man["code"])
     if cs.kind != "gray":
-        raise InputError(man.get("_path", "manifest.json"), f"decoder expects Gray codes, manifest says {cs.kind}")
-    white = frames[man["white"]]
-    black = frames[man["black"]] if man.get("black") else np.zeros_like(white)
+        raise InputError(where, f"decoder expects Gray codes, manifest says {cs.kind}")
+    white = captured(man, frames, man["white"], "white").mean(axis=0)
+    black = captured(man, frames, man["black"], "black").mean(axis=0) if man.get("black") else np.zeros_like(white)
 
     def level(img, ch):  # packed: each pattern has its own channel (and white/black level); else luminance
         return img[..., ch] if man["packed"] else img @ LUMA
 
-    value, signal = {}, {}
-    for fr in man["frames"]:
+    wb = [(level(white, c), level(black, c)) for c in (range(3) if man["packed"] else [0])]   # per channel
+    value, spread, chan, signal_chan = {}, {}, {}, {}
+    for i, fr in enumerate(man["frames"]):
+        stack = captured(man, frames, fr["file"], f"frames[{i}].file")
         for ch, (axis, bit, inv) in enumerate(fr["patterns"]):
-            value[(axis, int(bit), int(inv))] = level(frames[fr["file"]], ch)
-            signal[(axis, int(bit))] = np.maximum(level(white, ch) - level(black, ch), 0.0)
+            key, lv = (axis, int(bit), int(inv)), level(stack, ch)
+            value[key] = lv[0] if len(lv) == 1 else lv.mean(axis=0)
+            if len(lv) > 1:
+                spread[key] = lv.var(axis=0, ddof=1) / len(lv)   # variance of the mean
+            chan[key] = signal_chan[(axis, int(bit))] = ch if man["packed"] else 0   # signal: the later of a pair
+    order = [(axis, b) for axis, bits in (("x", cs.bits_x), ("y", cs.bits_y)) for b in reversed(range(bits))]
+    missing = [(axis, b, inv) for axis, b in order for inv in (0, 1) if (axis, b, inv) not in value]
+    if missing:
+        raise InputError(where, f"no frame holds pattern {missing[0]}")
+
+    def pairs(d, inv):
+        return np.stack([d[(axis, b, inv)] for axis, b in order])
+
+    pos, neg = pairs(value, 0), pairs(value, 1)
+    var = pairs(spread, 0) + pairs(spread, 1) if len(spread) == len(value) else None   # every frame repeated
+    base = np.stack([sum(wb[chan[(axis, b, 0)]]) + sum(wb[chan[(axis, b, 1)]]) for axis, b in order]) / 2
+    sigma = bit_noise(pos, neg, base, var)
+    noisy = bool(sigma.any())   # renders: exactly 0, and the contrast test alone decides
+    diff = pos - neg
+    live = np.sqrt(box_mean(np.square(diff), 7)) >= opts.live_k * sigma if noisy else True   # not blurred out
     lum = (white - black) @ LUMA
-    trusted = lum >= opts.min_signal
-    codes = {}
+    trusted = lum >= np.maximum(opts.min_signal, opts.signal_k * np.median(sigma, axis=0) if noisy else 0.0)
+    trusted &= lit_directly(lum, opts.min_fill)
+    signal = np.stack([np.maximum(np.subtract(*wb[signal_chan[(axis, b)]]), 0.0) for axis, b in order])
+    codes, i = {}, 0
     for axis, bits, n in (("x", cs.bits_x, cs.cols), ("y", cs.bits_y, cs.rows)):
-        order = list(reversed(range(bits)))
-        try:
-            pos = np.stack([value[(axis, b, 0)] for b in order])
-            neg = np.stack([value[(axis, b, 1)] for b in order])
-        except KeyError as e:
-            raise InputError(man.get("_path", "manifest.json"), f"no frame holds pattern {e.args[0]}") from None
-        sig = np.stack([signal[(axis, b)] for b in order])
-        codes[axis], ok = decode_codes(pos, neg, sig, opts.min_contrast)
+        axis_live = live[i:i + bits] if noisy else True
+        codes[axis], ok = decode_codes(pos[i:i + bits], neg[i:i + bits], signal[i:i + bits], opts.min_contrast,
+                                       opts.noise_k * sigma[i:i + bits], axis_live)
         trusted &= ok & (codes[axis] < n)
+        i += bits
+    if noisy:
+        shaky = (np.abs(diff) < opts.sure_k * sigma).any(axis=0)   # noise could have flipped a bit
+        trusted = consistent(codes, trusted, shaky, cs.subpixel, opts.max_jump)
     return cs, codes, trusted, lum
 
 
@@ -230,15 +351,18 @@ def load_frame_folder(folder) -> tuple[dict, dict[str, np.ndarray], tuple[int, i
     man_path = folder / "manifest.json"
     if not man_path.is_file():
         raise InputError(man_path, "no manifest.json in the frame folder")
-    man = read_json(man_path)
-    for key in ("width", "height", "roi", "code", "packed", "frames", "white"):
-        if key not in man:
-            raise InputError(man_path, f"manifest lacks '{key}'")
+    man = check_manifest(read_json(man_path), man_path)
     man["_path"] = str(man_path)
     x0, y0, x1, y1 = man["roi"]
     shape = (y1 - y0, x1 - x0)
-    names = [f["file"] for f in man["frames"]] + [man["white"]] + ([man["black"]] if man.get("black") else [])
-    return man, {n: read_frame(folder / n, shape) for n in names}, shape
+    return man, {n: read_frame(folder / n, shape) for n in frame_files(man)}, shape
+
+
+def frame_files(man: dict) -> list[str]:
+    """Every file the pattern, white and black entries name (all captures of each)."""
+    entries = [(f"frames[{i}].file", f["file"]) for i, f in enumerate(man["frames"])] + [("white", man["white"])]
+    entries += [("black", man["black"])] if man.get("black") else []
+    return [n for what, e in entries for n in capture_files(man, e, what)]
 
 
 def decode_folder(folder, opts: DecodeOptions = DecodeOptions(), reference=None) -> Matte:
@@ -263,7 +387,8 @@ def decode_folder(folder, opts: DecodeOptions = DecodeOptions(), reference=None)
         if man.get("rho_reference"):
             rho = rho / np.maximum(read_single(folder / man["rho_reference"], shape), 1e-6)
     elif man.get("rho_reference"):  # photos: the white capture over the object-free white capture
-        rho = (frames[man["white"]] @ LUMA) / np.maximum(read_single(folder / man["rho_reference"], shape), 1e-6)
+        white = captured(man, frames, man["white"], "white").mean(axis=0)
+        rho = (white @ LUMA) / np.maximum(read_single(folder / man["rho_reference"], shape), 1e-6)
     return decode(man, frames, opts, mask=mask, rho=rho, reference=screen)
 
 

@@ -116,7 +116,8 @@ def test_uncertain_pixels_are_invalid_not_wrong_and_the_published_recipe_gets_th
     err = np.linalg.norm(m.flow - flow, axis=-1)
     valid = m.valid & inner
     wrong = (err > 1.0) & valid   # more than the nearest-texel rounding (at most 0.71 px)
-    assert valid.sum() > 0.5 * inner.sum(), "the decoder should still read most pixels"
+    # 0.50 measured since validity became noise-aware (0.53 before): the floor leaves room, the wrong count is the test
+    assert valid.sum() > 0.4 * inner.sum(), "the decoder should still read a large part"
     assert wrong.sum() <= 0.001 * valid.sum()
 
     # Published recipe: plain binary, no inverses, frame / max > 190/255, on the same capture conditions.
@@ -292,3 +293,118 @@ def test_reference_fit_accepts_coarse_texels():
     tx, ty, w = np.einsum("ij,jab->iab", H_true, np.stack([cx, cy, np.ones_like(cx)]))
     tx, ty = tx / w, ty / w
     assert np.hypot(qx - tx, qy - ty).max() < 0.5
+
+
+# --- camera noise (issue 12): the scenes of bench/decode_noise.py, point-sampled as synth_frames does ----------
+NW, NH = 160, 120
+
+
+def lens_flow(texel: float):
+    """Flow of a smooth lens seen against the monitor, plus a shift: texels `texel` px wide in the image (2: a 2x
+    magnifier), about 5 px of warp; at texel 1 a strip of the view lands past the monitor's edge."""
+    def flow(u, v):
+        du, dv = 2.5 * np.sin(v / 17.0) + 0.02 * (u - 80), 2.0 * np.cos(u / 13.0) - 0.015 * (v - 60)
+        return np.stack([(u - 80) * (1 / texel - 1) + 2.6 + du / texel,
+                         (v - 60) * (1 / texel - 1) - 1.8 + dv / texel], -1)
+    return flow
+
+
+def noisy_capture(texel: float, blur: float, noise: float, captures: int = 1, seed: int = 0):
+    """(manifest, frames, truth flow, lit, far): 160x120 monitor patterns (subpixel 1, margin 0, one pattern per
+    frame) through lens_flow, a dark disc (no screen), Gaussian blur, then per capture noise, clipping and 8 bits
+    (`captures` of each pattern frame, one white and one black).
+    lit: the pixel centre sees the screen; far: 3 px or more from any pixel that does."""
+    import cv2
+    cs, pad = CodeSpace(NW, NH), 8
+    v, u = np.mgrid[-pad:NH + pad, -pad:NW + pad].astype(np.float64)
+    flow = lens_flow(texel)(u, v)
+    man, clean = synth_frames(cs, False, flow, roi=[-pad, -pad, NW + pad, NH + pad])
+    disc = ((u - 110.0) ** 2 + (v - 64.0) ** 2 < 16.0 ** 2)[..., None]
+    q = np.stack([u, v], -1) + flow
+    lit = ((q > -0.5) & (q < [NW - 0.5, NH - 0.5])).all(-1) & ~disc[..., 0]
+    man["roi"] = [0, 0, NW, NH]
+    rng = np.random.default_rng(seed)
+    crop = (slice(pad, pad + NH), slice(pad, pad + NW))
+    frames = {}
+
+    def shots(name, img, n):
+        img = cv2.GaussianBlur(np.where(disc, 0.0, img).astype(np.float32), (0, 0), blur)[crop]
+        names = [name] if n == 1 else [f"{i}_{name}" for i in range(n)]
+        for k in names:
+            frames[k] = np.rint(np.clip(img + rng.normal(0, noise, img.shape), 0, 1) * 255).astype(np.float32) / 255
+        return names[0] if n == 1 else names
+
+    for fr in man["frames"]:
+        fr["file"] = shots(fr["file"], clean[fr["file"]], captures)
+    # white and black captured once (the manifest schema takes lists for pattern frames only)
+    man["white"], man["black"] = shots("white.exr", clean["white.exr"], 1), shots("black.exr", clean["black.exr"], 1)
+    if captures > 1:
+        man["captures"] = captures
+    lit = lit[crop]
+    far = cv2.distanceTransform((~lit).astype(np.uint8), cv2.DIST_L2, 5) >= 3
+    return man, frames, flow[crop], lit, far
+
+
+def noisy_scores(man, frames, flow, lit, far):
+    """(coverage of the lit pixels, valid-but-wrong (> 1 px) fraction of all pixels, valid off-screen pixels)."""
+    m = decode(man, frames, mask=np.ones((NH, NW), bool))
+    wrong = m.valid & (np.linalg.norm(m.flow - flow, axis=-1) > 1.0)
+    return (m.valid & lit).sum() / lit.sum(), wrong.mean(), int(m.valid[far].sum())
+
+
+@pytest.mark.parametrize("noise, texel, floor", [(0.05, 2, 0.75), (0.15, 2, 0.2), (0.15, 1, 0.0)])
+def test_noisy_blurred_capture_is_valid_only_where_right(noise, texel, floor):
+    """Blur sigma 1.5 px, 8-bit noise: at most 0.1 % of all pixels valid but more than 1 px wrong (the contrast
+    test alone: 0.3-9 %, bench/decode_noise.py), coverage above the floor (docs/RENDERING.md, "Decoding under
+    camera noise"; 1-px texels are blurred out at 1.5 px: no coverage, but nothing wrong either), and pixels
+    that see no screen invalid."""
+    coverage, wrong, off = noisy_scores(*noisy_capture(texel, 1.5, noise))
+    assert wrong <= 0.001, f"{100 * wrong:.3f} % valid but wrong"
+    assert coverage >= floor, f"coverage {100 * coverage:.1f} %"
+    assert off == 0
+
+
+def test_three_captures_decode_better_than_one():
+    """`captures: 3` (each frame's "file" lists 3 names, averaged): more coverage, still nothing wrong."""
+    one = noisy_scores(*noisy_capture(2, 1.5, 0.15))
+    three = noisy_scores(*noisy_capture(2, 1.5, 0.15, captures=3))
+    assert three[0] >= one[0] + 0.3, (one, three)
+    assert three[1] <= 0.001 and three[2] == 0
+
+
+def test_captures_in_a_frame_folder(tmp_path):
+    """A folder whose pattern frames list 3 files each decodes as the same frames in memory; a frame listing a
+    number of files other than 1 or `captures` is one InputError naming the entry."""
+    import json
+
+    from matting_render.errors import InputError
+    from matting_render.io import write_png
+    man, frames, *_ = noisy_capture(2, 1.0, 0.1, captures=3)
+    for name, img in frames.items():
+        write_png(tmp_path / name.replace(".exr", ".png"), np.rint(img * 255).astype(np.uint8))
+    folder_man = json.loads(json.dumps(man).replace(".exr", ".png"))
+    (tmp_path / "manifest.json").write_text(json.dumps(folder_man))
+    a, b = decode_folder(tmp_path), decode(man, frames)
+    assert b.valid.mean() > 0.5 and np.array_equal(a.valid, b.valid) and np.array_equal(a.flow, b.flow)
+    man["frames"][2]["file"] = man["frames"][2]["file"][:2]
+    with pytest.raises(InputError, match=r"frames\[2\]\.file"):
+        decode(man, frames)
+
+
+def test_clean_frames_have_zero_noise_and_decode_as_before():
+    """Exact frames: the noise estimate is 0 (not NaN), so the contrast floor alone decides and flow that jumps
+    anywhere (random landing points) stays valid: the neighbourhood check only second-guesses noisy bits."""
+    from matting_render.decode import bit_noise
+    cs = CodeSpace(40, 30, margin=4)
+    rng = np.random.default_rng(3)
+    v, u = np.mgrid[0:30, 0:40]
+    flow = np.stack([cs.landing(rng.integers(0, cs.cols, (30, 40))) - u,
+                     cs.landing(rng.integers(0, cs.rows, (30, 40))) - v], -1)
+    man, frames = synth_frames(cs, False, flow)
+    pos = np.stack([frames[f["file"]][..., 0] for f in man["frames"][0::2]])
+    neg = np.stack([frames[f["file"]][..., 0] for f in man["frames"][1::2]])
+    sigma = bit_noise(pos, neg, np.ones_like(pos))
+    assert np.isfinite(sigma).all() and sigma.max() == 0.0
+    m = decode(man, frames, mask=np.ones((30, 40), bool))
+    assert m.valid.all()
+    np.testing.assert_allclose(m.flow, flow, atol=1e-5)

@@ -1,0 +1,225 @@
+"""Bad and unusual inputs a new user tried (issue 12), through the real command lines: each ends with exit 2, one
+stderr line `error: FILE-OR-KEY: problem`, no traceback, and no new file. Runs that fail halfway (a full disk)
+leave nothing behind and finish with --resume once there is space.
+
+Related refusals tested beside the code they guard: a damaged or other-objects `train --resume`
+(test_train.py), `evaluate` on a dataset whose objects differ from the checkpoint's and `predict` with a box off
+the image (test_evaluate.py), a damaged image record (test_dataset.py).
+"""
+import contextlib
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+import trimesh
+import yaml
+from bop_fixture import write_fixture
+from click.testing import CliRunner
+
+REPO = Path(__file__).resolve().parent.parent
+CFG = REPO / "configs" / "demo.yaml"
+SMALL_NET = ["--set", "data.input_res=64", "--set", "model.head_channels=32", "--set", "data.n_model_points=100",
+             "--batch-size", "2", "--device", "cpu"]
+
+
+def files_under(root: Path) -> set[str]:
+    return {p.relative_to(root).as_posix() for p in root.rglob("*")} if root.exists() else set()
+
+
+def error_lines(stderr: str) -> list[str]:
+    """stderr without progress-bar redraws."""
+    return [ln for ln in stderr.replace("\r", "\n").splitlines() if ln.strip() and "%|" not in ln]
+
+
+def assert_refused(code: int, stderr: str, *says: str) -> str:
+    lines = error_lines(stderr)
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), stderr[-3000:]
+    for s in says:
+        assert s in lines[0], lines[0]
+    return lines[0]
+
+
+def matting(*args, env=None, limit_file_bytes=None) -> subprocess.CompletedProcess:
+    def limit():  # Python ignores SIGXFSZ, so an oversized write fails with EFBIG as a full disk fails with ENOSPC
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_file_bytes, limit_file_bytes))
+
+    return subprocess.run([sys.executable, "-m", "matting_render.cli", *map(str, args)], capture_output=True,
+                          text=True, cwd=REPO, env=env, preexec_fn=limit if limit_file_bytes else None)
+
+
+def invoke(main, *args):
+    """Run a click command in this process; a warning would be one more stderr line for a user, so none may come."""
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        res = CliRunner().invoke(main, [str(a) for a in args])
+    if res.exit_code:
+        assert not seen, [str(w.message) for w in seen]
+    return res.exit_code, res.stderr if res.exit_code else res.output
+
+
+def demo_config(tmp_path: Path, **scene) -> Path:
+    data = yaml.safe_load(CFG.read_text())
+    data["scene"].update(scene)
+    data["splits"] = {"train_pbr": {"views": 1, "seed": 1}}
+    data["render"].update(rgb_samples=4, rho_samples=8)
+    p = tmp_path / "cfg.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+# ------------------------------------------------------------------------------------------------- render
+def test_impossible_scene_constraints_are_refused_before_anything_is_written(tmp_path):
+    cfg = demo_config(tmp_path, objects_per_image=[40, 40])
+    r = matting("render", "--config", cfg, "--out", tmp_path / "ds")
+    assert_refused(r.returncode, r.stderr, str(cfg), "objects_per_image [40, 40]")
+    assert not (tmp_path / "ds").exists()
+
+
+def test_models_dir_files_named_like_the_objects_are_used_and_broken_ones_refused(tmp_path):
+    from matting_render.models import procedural
+
+    models = tmp_path / "cad"
+    models.mkdir()
+    bottle = procedural("bottle_0")[0]
+    bottle.export(models / "bottle_0.ply")
+    cfg = demo_config(tmp_path)
+    r = matting("render", "--config", cfg, "--out", tmp_path / "ok", "--views", "0", "--models-dir", models)
+    assert r.returncode == 0, r.stderr
+    sources = {v["name"]: v["source"] for v in yaml.safe_load((tmp_path / "ok/models/objects.yaml").read_text())
+               .values()}
+    assert sources["bottle_0"] == str((models / "bottle_0.ply").resolve())
+    assert sources["mug_0"].startswith("procedural:")   # no file named mug_0: its stand-in
+
+    open_bottle = trimesh.Trimesh(bottle.vertices, bottle.faces[:-3])
+    open_bottle.export(models / "bottle_0.ply")
+    r = matting("render", "--config", cfg, "--out", tmp_path / "ds", "--models-dir", models)
+    assert_refused(r.returncode, r.stderr, str(models / "bottle_0.ply"), "not watertight", "open edges")
+    (models / "bottle_0.ply").unlink()
+    (models / "mug_0.obj").write_text("v 0 0 0\nthis is not an OBJ file\n")
+    r = matting("render", "--config", cfg, "--out", tmp_path / "ds", "--models-dir", models)
+    assert_refused(r.returncode, r.stderr, str(models / "mug_0.obj"))
+    (models / "mug_0.ply").write_text("ply\n")
+    r = matting("render", "--config", cfg, "--out", tmp_path / "ds", "--models-dir", models)
+    assert_refused(r.returncode, r.stderr, "several model files match", "mug_0.obj, mug_0.ply")
+    assert not (tmp_path / "ds").exists()
+
+
+def test_render_into_a_read_only_place_is_one_line(tmp_path):
+    if os.geteuid() == 0:            # root ignores file modes: /proc refuses new entries to anyone
+        out = Path("/proc/reflow6d_test/ds")
+    else:
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o555)
+        out = ro / "ds"
+    r = matting("render", "--config", demo_config(tmp_path), "--out", out)
+    assert_refused(r.returncode, r.stderr, str(out.parent.parent) if os.geteuid() == 0 else str(out))
+    assert not out.exists()
+
+
+@contextlib.contextmanager
+def small_disk(path: Path, size: str):
+    """A tmpfs of `size` at `path` when this machine lets us mount one, else None (then a file-size limit)."""
+    path.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                             capture_output=True).returncode == 0 if os.geteuid() == 0 else False
+    try:
+        yield mounted
+    finally:
+        if mounted:
+            subprocess.run(["umount", str(path)], check=True)
+
+
+@pytest.mark.blender
+def test_full_disk_is_one_line_leaves_nothing_and_resume_finishes(tmp_path):
+    cfg = demo_config(tmp_path)
+    with small_disk(tmp_path / "disk", "3m") as mounted:
+        out = tmp_path / "disk" / "ds"
+        r = matting("render", "--config", cfg, "--out", out, limit_file_bytes=None if mounted else 60_000)
+        line = assert_refused(r.returncode, r.stderr, str(tmp_path / "disk"))
+        assert ("No space left" in line or "no space left" in line) if mounted else "File too large" in line
+        assert not out.exists()
+        if mounted:
+            subprocess.run(["mount", "-o", "remount,size=200m", str(tmp_path / "disk")], check=True)
+        r = matting("render", "--config", cfg, "--out", out, "--resume")
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert "rendered 1 images" in r.stdout
+        assert json.loads((out / "train_pbr/000000/scene_gt.json").read_text())["0"]
+        assert not (out / ".work").exists()
+
+
+# ------------------------------------------------------------------------------------------------ decoder
+def _frames(tmp_path: Path) -> Path:
+    r = matting("patterns", "--width", 32, "--height", 24, "--out", tmp_path / "frames")
+    assert r.returncode == 0, r.stderr
+    return tmp_path / "frames"
+
+
+MANIFEST_EDITS = [
+    ("roi is a string", lambda m: m.update(roi="0,0,32,24"), "roi: expected [x0, y0, x1, y1]"),
+    ("roi outside", lambda m: m.update(roi=[0, 0, 64, 24]), "roi: [0, 0, 64, 24] is not a non-empty box"),
+    ("frame without file", lambda m: m["frames"][2].pop("file"), "frames[2]: lacks 'file'"),
+    ("frames not a list", lambda m: m.update(frames={"file": "a.png"}), "frames: expected a non-empty list"),
+    ("pattern axis", lambda m: m["frames"][0].update(patterns=[["z", 0, 0]]), "frames[0].patterns[0][0]"),
+    ("width text", lambda m: m.update(width="32"), "width: expected an integer"),
+    ("code not an object", lambda m: m.update(code="gray"), "code: expected an object"),
+    ("no white", lambda m: m.pop("white"), "manifest lacks 'white'"),
+]
+
+
+@pytest.mark.parametrize("what, edit, says", MANIFEST_EDITS, ids=[e[0] for e in MANIFEST_EDITS])
+def test_decoder_refuses_a_bad_manifest_naming_the_field(tmp_path, what, edit, says):
+    frames = _frames(tmp_path)
+    man = json.loads((frames / "manifest.json").read_text())
+    edit(man)
+    (frames / "manifest.json").write_text(json.dumps(man))
+    r = matting("decode-graycode", frames, "--out", tmp_path / "out")
+    assert_refused(r.returncode, r.stderr, str(frames / "manifest.json"), says)
+    assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------------------ train / evaluate
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A fixture dataset and a 1-iteration checkpoint trained on it through the CLI."""
+    from reflow6d.cli import main
+
+    tmp = tmp_path_factory.mktemp("trained")
+    root = write_fixture(tmp / "ds", n_images=4)
+    code, err = invoke(main, "train", "--data", root, "--out", tmp / "run", "--iterations", 1, *SMALL_NET)
+    assert code == 0, err
+    return root, tmp / "run" / "last.pt"
+
+
+def test_train_on_a_split_without_flow_is_refused_before_the_first_iteration(trained, tmp_path):
+    from reflow6d.cli import main
+
+    root = shutil.copytree(trained[0], tmp_path / "ds")
+    shutil.rmtree(root / "train_pbr" / "000000" / "flow")
+    code, err = invoke(main, "train", "--data", root, "--out", tmp_path / "run", "--iterations", 1, *SMALL_NET)
+    assert_refused(code, err, str(root / "train_pbr/000000/flow/000000_000000.exr"), "kinds: flow")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage"])
+def test_resume_and_evaluate_refuse_a_damaged_checkpoint_in_one_line(trained, tmp_path, damage):
+    from reflow6d.cli import main
+
+    root, good = trained
+    run = tmp_path / "run"
+    run.mkdir()
+    blob = good.read_bytes()
+    (run / "last.pt").write_bytes(blob[: len(blob) // 2] if damage == "truncated" else b"\x80\x04not a pickle")
+    before = files_under(tmp_path)
+    code, err = invoke(main, "train", "--data", root, "--out", run, "--iterations", 2, "--resume", *SMALL_NET)
+    assert_refused(code, err, str(run / "last.pt"), "cannot read checkpoint to resume")
+    code, err = invoke(main, "evaluate", "--data", root, "--split", "train_pbr", "--checkpoint", run / "last.pt",
+                       "--out", tmp_path / "eval")
+    line = assert_refused(code, err, str(run / "last.pt"), "cannot read checkpoint")
+    assert "weights_only" not in line
+    assert files_under(tmp_path) == before
