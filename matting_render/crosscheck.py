@@ -131,18 +131,25 @@ class RhoSums:
 
     n: int = 0
     abs_sum: float = 0.0          # |d|
+    n_core: int = 0               # the bias is taken over the core pixels only (see `add`)
     signed_sum: float = 0.0       # d
     var_sum: float = 0.0          # sigma^2: the bias' own noise
     outliers: int = 0             # |d| > RHO_OUTLIER_Z sigma: a sub-pixel geometric difference, not noise
     abs_in: float = 0.0           # |d| and sigma over the others (inliers)
     sigma_in: float = 0.0
 
-    def add(self, d: np.ndarray, sigma: np.ndarray) -> None:
+    def add(self, d: np.ndarray, sigma: np.ndarray, core: np.ndarray | None = None) -> None:
+        """`core` (bias_core): pixels away from the silhouette and the rim of total internal reflection (they and
+        their neighbours inside both masks, with valid flow). At those edges a pixel's rho is an average over a step, and each renderer
+        weighs the step with its own pixel filter (Cycles' Gaussian, Mitsuba's box): a difference of +-0.01-0.03
+        of the filters, not of the optics, that would bias small instances."""
         out = np.abs(d) > RHO_OUTLIER_Z * sigma + 1e-4        # 1e-4: float round-off where sigma is 0
+        core = np.ones(d.shape, bool) if core is None else core
         self.n += int(d.size)
         self.abs_sum += float(np.abs(d).sum())
-        self.signed_sum += float(d.sum())
-        self.var_sum += float((sigma ** 2).sum())
+        self.n_core += int(core.sum())
+        self.signed_sum += float(d[core].sum())
+        self.var_sum += float((sigma[core] ** 2).sum())
         self.outliers += int(out.sum())
         self.abs_in += float(np.abs(d[~out]).sum())
         self.sigma_in += float(sigma[~out].sum())
@@ -152,11 +159,12 @@ class RhoSums:
             setattr(self, k, getattr(self, k) + v)
 
     def metrics(self) -> dict:
-        n, n_in = self.n, self.n - self.outliers
+        n, n_in, nc = self.n, self.n - self.outliers, self.n_core
         return {"rho_px": n,
                 "rho_mae": self.abs_sum / n if n else None,
-                "rho_bias": self.signed_sum / n if n else None,
-                "rho_bias_sigma": float(np.sqrt(self.var_sum)) / n if n else None,
+                "rho_bias_px": nc,
+                "rho_bias": self.signed_sum / nc if nc else None,
+                "rho_bias_sigma": float(np.sqrt(self.var_sum)) / nc if nc else None,
                 "rho_mae_inliers": self.abs_in / n_in if n_in else None,
                 # E|d| = sigma sqrt(2/pi) for Gaussian d
                 "rho_mae_expected": float(np.sqrt(2.0 / np.pi)) * self.sigma_in / n_in if n_in else None,
@@ -174,6 +182,14 @@ def _epe_stats(e: np.ndarray) -> dict:
             "frac_epe_lt_1": float((e < 1.0).mean()) if e.size else None}
 
 
+def bias_core(both_mask: np.ndarray, valid_ds, valid_mi) -> np.ndarray:
+    """Pixels that, with their 8 neighbours, lie in both masks with valid flow in both (RhoSums.add)."""
+    import cv2
+
+    good = both_mask & np.asarray(valid_ds, bool) & np.asarray(valid_mi, bool)
+    return cv2.erode(good.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0).astype(bool)
+
+
 def compare_instance(flow_ds, valid_ds, mask_ds, rho_ds, flow_mi, valid_mi, mask_mi, rho_mi, *,
                      rho_samples: tuple[int, int]) -> tuple[dict, dict]:
     """Metrics of the dataset's matte against Mitsuba's, and the error maps behind them.
@@ -188,7 +204,8 @@ def compare_instance(flow_ds, valid_ds, mask_ds, rho_ds, flow_mi, valid_mi, mask
     epe_map = np.linalg.norm(np.asarray(flow_ds, np.float64) - flow_mi, axis=-1)
     rho_d = np.asarray(rho_ds, np.float64) - rho_mi
     rho = RhoSums()
-    rho.add(rho_d[both_mask], rho_noise_sigma(rho_ds, rho_mi, *rho_samples)[both_mask])
+    core = bias_core(both_mask, valid_ds, valid_mi)
+    rho.add(rho_d[both_mask], rho_noise_sigma(rho_ds, rho_mi, *rho_samples)[both_mask], core[both_mask])
     m = {
         "mask_px_dataset": int(mask_ds.sum()), "mask_px_mitsuba": int(mask_mi.sum()),
         **_epe_stats(epe_map[both]),
@@ -304,7 +321,7 @@ class PooledCounts:
 
 # ----------------------------------------------------------------------------------------------- dataset check
 RHO_KEYS = ("max_rho_bias", "rho_mae_margin", "rho_mae_tolerance", "max_rho_outliers", "max_rho_mae")
-RHO_METRICS = ("rho_px", "rho_mae", "rho_bias", "rho_bias_sigma", "rho_mae_inliers", "rho_mae_expected",
+RHO_METRICS = ("rho_px", "rho_mae", "rho_bias_px", "rho_bias", "rho_bias_sigma", "rho_mae_inliers", "rho_mae_expected",
                "rho_outlier_frac")
 
 

@@ -17,7 +17,13 @@ from click.testing import CliRunner
 from matting_render import io
 from matting_render.analytic import sphere_refraction
 from matting_render.cli import main
-from matting_render.crosscheck import DEFAULT_THRESHOLDS, RhoSums, rho_noise_sigma, threshold_failures
+from matting_render.crosscheck import (
+    DEFAULT_THRESHOLDS,
+    RhoSums,
+    bias_core,
+    rho_noise_sigma,
+    threshold_failures,
+)
 from matting_render.mitsuba_render import render_rho, trace_refraction
 from matting_render.mitsuba_setup import find_libllvm, select_variant
 
@@ -261,6 +267,27 @@ def test_rho_noise_model_matches_binomial_sampling():
         s3 = RhoSums()
         s3.add(a - b, rho_noise_sigma(a, b, 16 * n1, n2))
         assert any(f.startswith("rho_mae_inliers") for f in threshold_failures(s3.metrics(), DEFAULT_THRESHOLDS))
+
+
+def test_rho_bias_is_judged_away_from_silhouettes_and_the_reflection_rim():
+    """A pixel filter's difference at the silhouette (every edge pixel +0.03) leaves the bias alone; the same
+    offset on the core pixels fails it. Invalid-flow pixels (the rim of total internal reflection) count as edges."""
+    mask = np.zeros((40, 40), bool)
+    mask[10:30, 10:30] = True
+    valid = mask.copy()
+    valid[15, 15] = False
+    core = bias_core(mask, valid, valid)
+    assert core.sum() == 18 * 18 - 9 and not core[10].any() and not core[14:17, 14:17].any()
+    rng = np.random.default_rng(1)
+    b = rng.uniform(0.3, 0.9, mask.shape)
+    a = np.clip(b + rng.normal(0, 0.002, mask.shape), 0, 1)
+    for offset_where, fails in ((mask & ~core, False), (core, True)):
+        s = RhoSums()
+        d = np.where(offset_where, a + 0.03, a) - b
+        s.add(d[mask], np.full(int(mask.sum()), 0.002), core[mask])
+        failures = threshold_failures(dict(s.metrics(), epe_median=0.1, epe_p95=0.2, mask_iou=1.0),
+                                      dict(DEFAULT_THRESHOLDS, max_rho_outliers=None, rho_mae_margin=None))
+        assert any(f.startswith("rho_bias") for f in failures) == fails, failures
 
 
 # ----------------------------------------------------------------------------------------------- Blender renders
