@@ -19,7 +19,8 @@ import numpy as np
 from matting_render.errors import InputError
 from matting_render.geometry import project, transform
 from matting_render.graycode import CodeSpace, pattern_1d
-from matting_render.io import read_image, read_mesh, to_unit_float
+from matting_render.io import read_image, to_unit_float
+from matting_render.normals import CREASE_DEG, emitted_warnings, read_shading_mesh
 
 CV_TO_BLENDER = np.diag([1.0, -1.0, -1.0])
 MM = 0.001
@@ -38,6 +39,8 @@ def run_main(main):
     result_path = job.pop("result_path", None)
     try:
         result = main(job)
+        # warnings (stderr) are lost when the caller runs Blender quietly: the result carries them back
+        result = dict(result or {}, warnings=emitted_warnings())
     except InputError as e:
         _write_result(result_path, {"error": {"path": e.path, "problem": e.problem}})
         print(f"error: {e.path}: {e.problem}", file=sys.stderr, flush=True)
@@ -45,7 +48,7 @@ def run_main(main):
     except Exception:
         traceback.print_exc()
         sys.exit(1)
-    _write_result(result_path, result or {})
+    _write_result(result_path, result)
 
 
 def _write_result(path, result: dict) -> None:
@@ -123,9 +126,10 @@ def setup_camera(scene, K, width: int, height: int, clip_end_m: float = 100.0):
     cam.matrix_world = _identity()
     scene.render.resolution_x = int(width)
     scene.render.resolution_y = int(height)
-    # Non-square pixels through the pixel aspect; the wider focal length keeps aspect 1.
+    # Non-square pixels through the pixel aspect (width : height = fy : fx); Blender clamps values below 1, so the
+    # larger focal length keeps aspect 1.
     aspect = fy / fx
-    scene.render.pixel_aspect_x = 1.0 if fx >= fy else 1.0 / aspect
+    scene.render.pixel_aspect_x = 1.0 if fx >= fy else aspect
     scene.render.pixel_aspect_y = 1.0 / aspect if fx >= fy else 1.0
     cam_data.sensor_fit = "HORIZONTAL"
     cam_data.sensor_width = 36.0
@@ -175,11 +179,11 @@ def mesh_object(scene, name: str, vertices_mm, faces, normals=None, collection=N
     return obj
 
 
-def import_mesh(scene, path, name: str = "object", collection=None):
-    """PLY/OBJ in mm -> object; shading normals are the file's vertex normals (else trimesh's), see FORMATS.md."""
-    mesh = read_mesh(path)
-    normals = np.asarray(mesh.vertex_normals, np.float64)
-    return mesh_object(scene, name, mesh.vertices, mesh.faces, normals, collection), mesh
+def import_mesh(scene, path, name: str = "object", collection=None, crease_deg: float = CREASE_DEG):
+    """PLY/OBJ in mm -> (object, ShadingMesh): the split vertices and shading normals of
+    matting_render.normals.read_shading_mesh (Mitsuba gets the same arrays) as custom normals."""
+    mesh = read_shading_mesh(path, crease_deg)
+    return mesh_object(scene, name, mesh.vertices, mesh.faces, mesh.normals, collection), mesh
 
 
 def object_attribute(nt, name: str):

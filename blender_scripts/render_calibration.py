@@ -40,7 +40,7 @@ class Stage:
         bc.enable_passes(self.scene, object_index=True)
         self.screen = bc.Screen(self.scene)
         self.cam = None
-        self.meshes: dict = {}      # mesh_path -> (object, trimesh)
+        self.meshes: dict = {}      # (mesh_path, crease_deg) -> (object, normals.ShadingMesh)
         self.materials: dict = {}   # (ior, roughness, code_bsdf) -> material
 
     def set_camera(self, view: MatteView) -> None:
@@ -49,14 +49,16 @@ class Stage:
         self.cam = bc.setup_camera(self.scene, view.K, view.width, view.height)
 
     def show_object(self, view: MatteView):
-        """The view's mesh alone (imported on first use), posed, in the view's glass; (object, trimesh)."""
+        """The view's mesh alone (imported on first use), posed, in the view's glass; (object, ShadingMesh)."""
         for o, _ in self.meshes.values():
             o.hide_render = True
-        if view.mesh_path not in self.meshes:
-            obj, tm = bc.import_mesh(self.scene, view.mesh_path, name=f"object_{len(self.meshes)}")
+        key = (view.mesh_path, view.crease_deg)
+        if key not in self.meshes:
+            obj, tm = bc.import_mesh(self.scene, view.mesh_path, name=f"object_{len(self.meshes)}",
+                                     crease_deg=view.crease_deg)
             obj.pass_index = 1
-            self.meshes[view.mesh_path] = (obj, tm)
-        obj, tm = self.meshes[view.mesh_path]
+            self.meshes[key] = (obj, tm)
+        obj, tm = self.meshes[key]
         obj.hide_render = False
         obj.matrix_world = bc.pose_matrix(view.R, view.t)
         mat = self.material(view)

@@ -26,7 +26,7 @@ import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
 from matting_render.graycode import CodeSpace  # noqa: E402
-from matting_render.io import read_mesh  # noqa: E402
+from matting_render.normals import read_shading_mesh  # noqa: E402
 from matting_render.render import SceneImage, from_dict  # noqa: E402
 from matting_render.scene import Distractor  # noqa: E402
 
@@ -125,10 +125,8 @@ def add_bodies(scene, img: SceneImage, cache):
     """Glass instances (pass index k+1), then distractors; (objects, their projected boxes)."""
     bodies, boxes = [], []
     for k, inst in enumerate(img.objects):
-        if inst.mesh_path not in cache["meshes"]:
-            cache["meshes"][inst.mesh_path] = read_mesh(inst.mesh_path)
-        tm = cache["meshes"][inst.mesh_path]
-        obj = bc.mesh_object(scene, f"inst_{k}", tm.vertices, tm.faces, np.asarray(tm.vertex_normals))
+        tm = read_shading_mesh(inst.mesh_path, inst.crease_deg)   # the matte's surface (cached per file)
+        obj = bc.mesh_object(scene, f"inst_{k}", tm.vertices, tm.faces, tm.normals)
         bc.set_material(obj, bc.glass_material(f"glass_{k}", inst.ior))
         obj.matrix_world = bc.pose_matrix(inst.R, inst.t)
         obj.pass_index = k + 1
@@ -218,7 +216,7 @@ def main(job):
     images = [from_dict(SceneImage, d, f"images[{i}]") for i, d in enumerate(job["images"])]  # all checked first
     threads = int(job["threads"])
     scene = bc.reset_scene()
-    cache = {"meshes": {}}
+    cache = {}
     results = []
     for img in images:
         t0 = time.perf_counter()

@@ -74,6 +74,7 @@ class RenderConfig:
     code_margin: int = 64
     light_count: tuple[int, int] = (1, 3)
     world_strength: tuple[float, float] = (0.2, 1.0)
+    crease_deg: float = 30.0                  # shading normals: smooth up to this dihedral angle, split beyond
 
 
 @dataclass(frozen=True)
@@ -206,7 +207,8 @@ def _parse_render(P: Path, data) -> RenderConfig:
         "code_subpixel": lambda w, v: number(P, w, v, int, 1, 16),
         "code_margin": lambda w, v: number(P, w, v, int, 0),
         "light_count": lambda w, v: number_range(P, w, v, int, 0),
-        "world_strength": lambda w, v: number_range(P, w, v, float, 0.0)})
+        "world_strength": lambda w, v: number_range(P, w, v, float, 0.0),
+        "crease_deg": lambda w, v: number(P, w, v, float, 0.0, 180.0)})
     if render.backgrounds == "dir":
         if not render.backgrounds_dir:
             raise InputError(P, "render.backgrounds is 'dir' but render.backgrounds_dir is not set")

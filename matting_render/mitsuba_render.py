@@ -18,28 +18,26 @@ import numpy as np
 
 from .geometry import pixel_rays, project
 from .mitsuba_setup import select_variant
+from .normals import CREASE_DEG, read_shading_mesh
 
 MM = 1e-3                 # dataset mm -> Mitsuba metres
 SPAWN_EPS = 1e-6          # m; new ray origins move this far along the new direction (default spawn: 0.1 px errors)
 
 
 # ----------------------------------------------------------------------------------------------- posed mesh
-def load_posed_mesh(mesh_path, R, t):
+def load_posed_mesh(mesh_path, R, t, crease_deg: float = CREASE_DEG):
     """PLY/OBJ (mm, model frame) -> trimesh in the camera frame, metres, with the shading normals Blender uses.
 
-    Normals are the file's vertex normals, else trimesh's (the rule of blender_scripts/bcommon.import_mesh), so
-    both renderers see the same smooth surface.
+    Vertices, faces and normals are `normals.read_shading_mesh`'s, the arrays blender_scripts/bcommon.import_mesh
+    gives Blender (split at creases of more than crease_deg), so both renderers see the same surface.
     """
     import trimesh
 
-    from . import io
-
-    mesh = io.read_mesh(mesh_path)
+    mesh = read_shading_mesh(mesh_path, crease_deg)
     R = np.asarray(R, np.float64).reshape(3, 3)
     t = np.asarray(t, np.float64).reshape(3)
-    normals = np.asarray(mesh.vertex_normals, np.float64) @ R.T
-    verts = (np.asarray(mesh.vertices, np.float64) @ R.T + t) * MM
-    return trimesh.Trimesh(verts, np.asarray(mesh.faces), vertex_normals=normals, process=False)
+    verts = (mesh.vertices @ R.T + t) * MM
+    return trimesh.Trimesh(verts, np.array(mesh.faces), vertex_normals=mesh.normals @ R.T, process=False)
 
 
 def projected_roi(mesh_cam, K, width: int, height: int, pad: int = 2):
@@ -186,19 +184,20 @@ def _flow_from_landings(land, landed, hit, K, roi, width: int, height: int, marg
 
 def trace_refraction(mesh_path, R, t, K, width: int, height: int, screen_depth_mm: float, ior: float,
                      max_depth: int = 16, margin_px: float | None = None, variant: str = "auto",
-                     tir_reflects: bool = True):
+                     tir_reflects: bool = True, crease_deg: float = CREASE_DEG):
     """Mitsuba refraction-only trace of one instance: flow (H, W, 2) px float32, valid (H, W) bool, mask bool.
 
     R, t: model-to-camera pose (OpenCV, t in mm). margin_px: when given, landings outside the code area
     [-0.5 - margin, W - 0.5 + margin] are invalid (what the Gray-code screen can decode); None: no limit.
     tir_reflects False: total internal reflection ends the ray (invalid) instead of reflecting it.
+    crease_deg: the shading normals' crease angle (`load_posed_mesh`), as the matte was rendered with.
     Only the pixels of the mesh's projected box are traced; the others miss.
     """
     import mitsuba as mi
 
     variant = select_variant(variant)
     K = np.asarray(K, np.float64).reshape(3, 3)
-    mesh = load_posed_mesh(mesh_path, R, t)
+    mesh = load_posed_mesh(mesh_path, R, t, crease_deg)
     scene = load_scene(mi, mesh)
     x0, y0, x1, y1 = roi = projected_roi(mesh, K, width, height)
     flow = np.zeros((height, width, 2), np.float32)
@@ -252,18 +251,20 @@ def _radiance_sums_vector(mi, scene, integrator, dirs: np.ndarray, spp: int, see
 
 def render_rho(mesh_path, R, t, K, width: int, height: int, screen_depth_mm: float, ior: float,
                spp: int = 1024, pixels: np.ndarray | None = None, margin_px: float | None = None,
-               max_depth: int = 32, seed: int = 0, variant: str = "auto", chunk_lanes: int = 1 << 21):
+               max_depth: int = 32, seed: int = 0, variant: str = "auto", chunk_lanes: int = 1 << 21,
+               crease_deg: float = CREASE_DEG):
     """rho (H, W) float32: the white screen seen through Mitsuba's dielectric (int_ior = ior, ext_ior 1), black world.
 
     Each pixel is `spp` paths along its pixel-centre ray (path integrator, no Russian roulette), divided by the
     object-free white, which is the emission 1. pixels: bool (H, W) of the pixels to render (default: the box
     of the projected mesh); the others are 1, the object-free value. margin_px: screen size as the code area.
+    crease_deg: as `trace_refraction`'s.
     """
     import mitsuba as mi
 
     variant = select_variant(variant)
     K = np.asarray(K, np.float64).reshape(3, 3)
-    mesh = load_posed_mesh(mesh_path, R, t)
+    mesh = load_posed_mesh(mesh_path, R, t, crease_deg)
     zs = float(screen_depth_mm) * MM
     scene = load_scene(mi, mesh, ior=ior, screen=screen_emitter(mi, K, width, height, zs, margin_px))
     integrator = mi.load_dict({"type": "path", "max_depth": int(max_depth), "rr_depth": int(max_depth) + 1,

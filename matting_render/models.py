@@ -4,6 +4,8 @@ Stand-ins are chosen by the name's prefix (`bottle_1` -> bottle, variant 1); eac
 from a seed of its name, so the same name always gives the same mesh. All are closed and watertight, in mm,
 with the model +z axis up (the axis of revolution). Vessels (bottle, cup, mug, bowl, vase) have real wall
 thickness; profile corners are rounded so that the smooth vertex normals written to the PLY match the surface.
+Every model goes through `shaded` (matting_render.normals) before it is written: the PLY's vertices and normals
+are the renderers' shading mesh (split at creases: a CAD box, the mug's handle joint), so they read it unchanged.
 
 Output (`write_models`): models/obj_XXXXXX.ply (mm, centred on the bbox centre, binary, vertex normals),
 models/models_info.json (BOP fields) and models/objects.yaml (obj_id -> name, source, ior).
@@ -161,7 +163,8 @@ def heart(rng):
         return -v  # positive inside
 
     b = [-1.3 * sx, -1.0 * sy, -1.2 * sz, 1.3 * sx, 1.0 * sy, 1.4 * sz]
-    mf = Manifold.level_set(f, b, 1.5)
+    # tolerance: vertices on the surface; interpolated crossings of this cubic-flat function fold the mesh
+    mf = Manifold.level_set(f, b, 1.5, 0.0, 0.05)
     mesh = mf.to_mesh()
     m = trimesh.Trimesh(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts), process=True)
     if m.volume < 0:
@@ -189,16 +192,37 @@ def procedural(name: str):
 
 # ----------------------------------------------------------------------------------------- CAD / checks
 def load_cad(path, units: str = "mm"):
-    """A user mesh in `units` -> trimesh in mm. Refuses meshes that are not closed."""
+    """A user mesh in `units` -> (trimesh in mm as the file lays it out, the file's vertex normals or None).
+    Refuses meshes that are not closed (vertices welded by position for the check)."""
+    import trimesh
+
     from .io import read_mesh
+    from .normals import file_vertex_normals
 
     path = Path(path)
-    m = read_mesh(path, process=True)
-    m.apply_scale(UNITS_TO_MM[units])
-    check_watertight(m, path)
-    if m.volume < 0:
+    raw = read_mesh(path)
+    normals = file_vertex_normals(path, raw)
+    closed = raw.copy()
+    closed.merge_vertices(merge_tex=True, merge_norm=True)   # a file split for its normals or UVs is closed too
+    check_watertight(closed, path)
+    m = trimesh.Trimesh(np.asarray(raw.vertices) * UNITS_TO_MM[units], raw.faces, process=False)
+    if closed.volume < 0:
         m.invert()
-    return m
+        normals = None if normals is None else -normals
+    return m, normals
+
+
+def shaded(mesh, normals, crease_deg: float, source: str | None = None):
+    """`mesh` with the shading vertices and normals of matting_render.normals (what the renderers will read back
+    from the written PLY); `source` names the file in the warning when its normals were averaged over creases."""
+    import trimesh
+
+    from .normals import replaced_warning, shading_mesh, warn_once
+
+    s = shading_mesh(mesh.vertices, mesh.faces, normals, crease_deg)
+    if s.replaced and source:
+        warn_once(replaced_warning(source, s.replaced, crease_deg))
+    return trimesh.Trimesh(s.vertices, s.faces, vertex_normals=s.normals, process=False)
 
 
 def check_watertight(mesh, path) -> None:
@@ -222,7 +246,7 @@ def build_models(cfg: DatasetConfig) -> list[Model]:
     for i, o in enumerate(cfg.objects):
         ior = o.ior if o.ior is not None else cfg.render.ior
         if o.file:
-            mesh, revolved, source = load_cad(o.file, cfg.model_units), False, str(o.file)
+            (mesh, normals), revolved, source = load_cad(o.file, cfg.model_units), False, str(o.file)
         else:
             try:
                 mesh, revolved = procedural(o.name)
@@ -234,7 +258,11 @@ def build_models(cfg: DatasetConfig) -> list[Model]:
         continuous = o.symmetries_continuous
         if continuous is None:
             continuous = Z_AXIS_SYMMETRY if revolved else []
-        out.append(Model(i + 1, o.name, centre(mesh), source, float(ior),
+        mesh = centre(mesh)
+        if not o.file:   # smooth by design (rounded profiles): trimesh's normals, split only at real creases
+            normals = mesh.vertex_normals
+        mesh = shaded(mesh, normals, cfg.render.crease_deg, source if o.file else None)
+        out.append(Model(i + 1, o.name, mesh, source, float(ior),
                          continuous, [list(map(float, s)) for s in o.symmetries_discrete]))
     return out
 
@@ -243,9 +271,16 @@ def diameter(points: np.ndarray) -> float:
     """Largest distance between two points (exact, over the convex hull's vertices, in chunks)."""
     import trimesh
 
-    p = np.asarray(points, np.float64)
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(p) < 2:
+        return 0.0
     if len(p) > 4:
         p = trimesh.convex.convex_hull(p).vertices
+    # a pair longer than a known one has both ends at least (known - max r) from the box centre: smooth models
+    # keep thousands of hull vertices (the heart 13 000), most of them nearer
+    r = np.linalg.norm(p - (p.min(0) + p.max(0)) / 2.0, axis=1)
+    known = float(np.linalg.norm(p - p[r.argmax()], axis=1).max())
+    p = p[r >= known - r.max() - 1e-9 * known]
     best = 0.0
     for i in range(0, len(p), 512):
         d = np.linalg.norm(p[i:i + 512, None] - p[None], axis=-1)

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError
+from .normals import CREASE_DEG, warn_once
 from .scene import Distractor, Light  # the sampler's records travel to Blender as they are
 
 REPO = Path(__file__).resolve().parent.parent
@@ -56,6 +57,7 @@ class MatteView:
     roughness: float = 0.0         # glass roughness (the published recipe uses 0.05)
     max_bounces: int = 32
     screen_images: list = field(default_factory=list)  # images shown on the screen, one extra frame each
+    crease_deg: float = CREASE_DEG  # shading normals split where faces meet at more (matting_render.normals)
 
 
 @dataclass
@@ -66,6 +68,7 @@ class SceneObject:
     R: list
     t: list
     ior: float
+    crease_deg: float = CREASE_DEG  # as MatteView's
 
 
 @dataclass
@@ -150,6 +153,9 @@ def run_blender_script(script: str, job: dict, threads: int = 0, quiet: bool = T
             env=env, capture_output=quiet, text=True,
         )
         result = json.loads(result_path.read_text()) if result_path.is_file() else {}
+        warnings = result.pop("warnings", [])
+        for line in warnings if quiet else []:       # Blender printed them itself when not quiet
+            warn_once(line)
         if "error" in result:
             raise InputError(result["error"]["path"], result["error"]["problem"])
         if proc.returncode != 0:
