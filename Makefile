@@ -7,10 +7,12 @@ VIEWS   ?=
 WORKERS ?= 1
 MODELS_DIR ?=
 OBJ     ?=
+BOP     ?=
+SPLIT   ?=
 RUN     ?= runs/$(DATASET)
 APT_LIBS := libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libsm6 libgl1 libxxf86vm1 libegl1 libglib2.0-0
 
-.PHONY: setup test lint test-fast demo render train eval crosscheck bench clean
+.PHONY: setup test lint test-fast demo render annotate train eval crosscheck bench clean
 
 setup: $(STAMP)
 
@@ -41,6 +43,11 @@ demo: setup
 
 render: setup
 	$(PY) -m matting_render.cli render --config configs/$(DATASET).yaml --out $(OUT) --workers $(WORKERS) $(if $(VIEWS),--views $(VIEWS)) $(if $(MODELS_DIR),--models-dir $(MODELS_DIR)) --resume
+
+# mattes for the GT poses of an existing BOP dataset: make annotate BOP=data/tod SPLIT=test [WORKERS=4]
+annotate: setup
+	$(if $(BOP),,$(error give BOP=DATASET_FOLDER))$(if $(SPLIT),,$(error give SPLIT=NAME))
+	$(PY) -m matting_render.cli annotate $(BOP) --split $(SPLIT) --workers $(WORKERS) $(if $(MODELS_DIR),--models-dir $(MODELS_DIR)) --resume
 
 crosscheck: setup
 	$(PY) -m matting_render.cli crosscheck $(OUT) --report $(OUT)/crosscheck.json

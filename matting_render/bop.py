@@ -100,9 +100,14 @@ def camera_json(width: int, height: int, fx: float, fy: float, cx: float, cy: fl
 def write_scene_jsons(scene_dir, records: dict[int, dict]) -> None:
     """scene_gt / scene_gt_info / scene_camera / scene_rfa .json of one scene from per-image records
     ({im_id: {"scene_gt": [...], "scene_gt_info": [...], "scene_camera": {...}, "scene_rfa": [...]}}), atomically."""
-    keys = sorted(records)
     for name in SCENE_JSONS:
-        io.write_json(Path(scene_dir) / f"{name}.json", {str(i): records[i][name] for i in keys})
+        write_scene_json(scene_dir, name, {i: r[name] for i, r in records.items()})
+
+
+def write_scene_json(scene_dir, name: str, per_image: dict[int, object]) -> None:
+    """One scene JSON (name: scene_gt, scene_gt_info, scene_camera, scene_rfa) from {im_id: entry}, keys sorted,
+    atomically."""
+    io.write_json(scene_json_path(scene_dir, name), {str(i): per_image[i] for i in sorted(per_image)})
 
 
 # ----------------------------------------------------------------------------------------------- targets
@@ -171,14 +176,18 @@ def read_model(root, obj_id: int):
     return io.read_mesh(model_path(root, obj_id))
 
 
-def object_names(root) -> dict[int, str]:
-    """obj_id -> name from models/objects.yaml ({obj_id: {name, source, ior}}, as `render` writes it); {} without."""
+def _objects_yaml(root) -> tuple[Path, dict]:
+    """(path, content) of models/objects.yaml ({obj_id: {name, source, ior}}, as `render` writes it); {} without."""
     p = objects_yaml_path(root)
-    if not p.is_file():
-        return {}
-    data = io.read_yaml(p) or {}
+    data = (io.read_yaml(p) or {}) if p.is_file() else {}
     if not isinstance(data, dict):
         raise InputError(p, "expected a mapping obj_id -> {name, source, ior}")
+    return p, data
+
+
+def object_names(root) -> dict[int, str]:
+    """obj_id -> name from models/objects.yaml ({obj_id: {name, source, ior}}, as `render` writes it); {} without."""
+    p, data = _objects_yaml(root)
     names = {}
     for k, v in data.items():
         try:
@@ -186,6 +195,19 @@ def object_names(root) -> dict[int, str]:
         except (KeyError, TypeError, ValueError):
             raise InputError(p, f"entry {k!r}: expected obj_id: {{name: ...}}") from None
     return names
+
+
+def object_iors(root) -> dict[int, float]:
+    """obj_id -> ior from models/objects.yaml, for the objects that give one ({} without the file)."""
+    p, data = _objects_yaml(root)
+    out = {}
+    for k, v in data.items():
+        if isinstance(v, dict) and v.get("ior") is not None:
+            try:
+                out[int(k)] = float(v["ior"])
+            except (TypeError, ValueError):
+                raise InputError(p, f"entry {k!r}: ior must be a number, got {v['ior']!r}") from None
+    return out
 
 
 def resolve_obj_ids(root, specs) -> list[int]:

@@ -13,6 +13,7 @@ from .errors import InputError
 COMMANDS = {
     "patterns": "matting_render.graycode:patterns_cmd",
     "render": "matting_render.dataset:render_cmd",
+    "annotate": "matting_render.annotate:annotate_cmd",
     "decode-graycode": "matting_render.decode:decode_cmd",
     "crosscheck": "matting_render.crosscheck:crosscheck_cmd",
     "composite": "matting_render.composite:composite_cmd",

@@ -48,6 +48,7 @@ class InstanceScene:
     ior: float
     margin_px: float | None          # the Gray code's margin (code.margin); None: no limit on the screen
     rho_samples: int | None = None   # Cycles samples of the dataset's rho (renderer.rho_samples); None: unrecorded
+    crease_deg: float = 30.0         # shading normals of its renders (renderer.crease_deg; 30 before it was recorded)
 
 
 def instance_scene(dataset, inst: bop.Instance) -> InstanceScene:
@@ -66,7 +67,8 @@ def instance_scene(dataset, inst: bop.Instance) -> InstanceScene:
     return InstanceScene(inst, bop.model_path(dataset, inst.obj_id),
                          float(bop.require(inst.rfa, "screen_depth_mm", path, where)),
                          float(bop.require(inst.rfa, "ior", path, where)),
-                         float(code["margin"]) if "margin" in code else None, n)
+                         float(code["margin"]) if "margin" in code else None, n,
+                         float((inst.rfa.get("renderer") or {}).get("crease_deg", 30.0)))
 
 
 def read_instance_scenes(dataset, split: str | None = None, views: int | None = None) -> list[InstanceScene]:
@@ -101,11 +103,12 @@ def mitsuba_matte(scene: InstanceScene, ds: Matte, *, rho_spp: int, max_depth: i
     t0 = time.perf_counter()
     flow, valid, mask = trace_refraction(scene.mesh_path, inst.R, inst.t, inst.K, w, h, scene.screen_depth_mm,
                                          scene.ior, max_depth=max_depth, margin_px=scene.margin_px,
-                                         variant=variant, tir_reflects=tir_reflects)
+                                         variant=variant, tir_reflects=tir_reflects, crease_deg=scene.crease_deg)
     t1 = time.perf_counter()
     if rho_spp > 0:
         rho = render_rho(scene.mesh_path, inst.R, inst.t, inst.K, w, h, scene.screen_depth_mm, scene.ior,
-                         spp=rho_spp, pixels=ds.mask | mask, margin_px=scene.margin_px, seed=seed, variant=variant)
+                         spp=rho_spp, pixels=ds.mask | mask, margin_px=scene.margin_px, seed=seed, variant=variant,
+                         crease_deg=scene.crease_deg)
     else:
         rho = np.asarray(ds.rho, np.float32)
     t2 = time.perf_counter()
@@ -140,9 +143,9 @@ class RhoSums:
 
     def add(self, d: np.ndarray, sigma: np.ndarray, core: np.ndarray | None = None) -> None:
         """`core` (bias_core): pixels away from the silhouette and the rim of total internal reflection (they and
-        their neighbours inside both masks, with valid flow). At those edges a pixel's rho is an average over a step, and each renderer
-        weighs the step with its own pixel filter (Cycles' Gaussian, Mitsuba's box): a difference of +-0.01-0.03
-        of the filters, not of the optics, that would bias small instances."""
+        their neighbours inside both masks, with valid flow). At those edges a pixel's rho is an average over a
+        step, and each renderer weighs the step with its own pixel filter (Cycles' Gaussian, Mitsuba's box): a
+        difference of +-0.01-0.03 of the filters, not of the optics, that would bias small instances."""
         out = np.abs(d) > RHO_OUTLIER_Z * sigma + 1e-4        # 1e-4: float round-off where sigma is 0
         core = np.ones(d.shape, bool) if core is None else core
         self.n += int(d.size)

@@ -129,13 +129,15 @@ class Renderer:
             out_dir=str(work), K=cam.K, width=cam.width, height=cam.height, screen_depth=s.screen_depth,
             background=str(work / "background.png"), margin=cfg.render.code_margin, world_color=s.world_color,
             world_strength=s.world_strength, lights=s.lights, distractors=s.distractors,
-            objects=[SceneObject(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, ior=self.models[i.obj_id].ior)
+            objects=[SceneObject(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, ior=self.models[i.obj_id].ior,
+                                  crease_deg=cfg.render.crease_deg)
                      for i in s.instances],
             rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise, seed=s.background_seed % 65536)
         views = [MatteView(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, K=cam.K, width=cam.width,
                            height=cam.height, out_dir=str(work / f"matte_{k}"), screen_depth=s.screen_depth,
                            ior=self.models[i.obj_id].ior, subpixel=cfg.render.code_subpixel,
-                           margin=cfg.render.code_margin, rho_samples=cfg.render.rho_samples)
+                           margin=cfg.render.code_margin, rho_samples=cfg.render.rho_samples,
+                           crease_deg=cfg.render.crease_deg)
                  for k, i in enumerate(s.instances)]
         return image, views
 
@@ -188,32 +190,54 @@ class Renderer:
     def write_instance(self, d: Path, im_id: int, k: int, inst, raw: dict, frames: Path, screen_depth: float,
                        blender: str):
         """Masks, xyz and the decoded matte of instance k; returns its scene_gt, scene_gt_info, scene_rfa entries."""
-        from .decode import decode_folder
-        from .io import read_json, write_flow_exr, write_gray_exr, write_png, write_rgb_exr
+        from .io import write_png, write_rgb_exr
 
         cfg, K = self.cfg, self.cfg.camera.K
-        idx, pos = raw["index"], raw["position"]
-        mask = raw.get(f"amodal_index_{k}", idx) == k + 1
+        idx = raw["index"]
+        mask, pos = instance_passes(raw, k)
         visib = idx == k + 1
         write_png(bop.map_path(d, "mask", im_id, k), mask.astype(np.uint8) * 255)
         write_png(bop.map_path(d, "mask_visib", im_id, k), visib.astype(np.uint8) * 255)
-        write_rgb_exr(bop.map_path(d, "xyz", im_id, k),
-                      to_model_xyz(raw.get(f"amodal_position_{k}", pos), inst.R, inst.t, mask))
-        matte = decode_folder(frames)
-        man = read_json(frames / "manifest.json")
-        write_flow_exr(bop.map_path(d, "flow", im_id, k), matte.flow, matte.valid)
-        write_gray_exr(bop.map_path(d, "rho", im_id, k), np.clip(matte.rho, 0.0, 1.0))
+        write_rgb_exr(bop.map_path(d, "xyz", im_id, k), to_model_xyz(pos, inst.R, inst.t, mask))
+        matte, man = write_matte(bop.map_path(d, "flow", im_id, k), bop.map_path(d, "rho", im_id, k), frames)
         m = self.models[inst.obj_id]
         gt = {"cam_R_m2c": [float(x) for x in np.ravel(inst.R)], "cam_t_m2c": [float(x) for x in inst.t],
               "obj_id": int(inst.obj_id)}
         info = gt_info(mask, visib, idx > 0, *amodal_extent(mask, K, inst.R, inst.t, m.mesh))
-        code_samples = int(man.get("renderer", {}).get("code_samples", 1))
-        rfa = {"obj_id": int(inst.obj_id), "screen_depth_mm": float(screen_depth), "ior": m.ior, "code": man["code"],
-               "renderer": {"engine": "CYCLES", "blender": blender, "code_samples": code_samples,
-                            "rho_samples": cfg.render.rho_samples, "bsdf_code": "refraction", "bsdf_rho": "glass",
-                            "rgb_samples": cfg.render.rgb_samples, "denoise": cfg.render.denoise},
-               "valid_px": int((matte.valid & matte.mask).sum())}
+        rfa = rfa_entry(inst.obj_id, screen_depth, m.ior, man, matte, cfg.render.rho_samples, blender,
+                        rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise,
+                        crease_deg=cfg.render.crease_deg)
         return gt, info, rfa
+
+
+# ----------------------------------------------------------------------------- per-instance files (render, annotate)
+def instance_passes(raw: dict, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Instance k's amodal mask and first-hit camera positions (mm) from render_scene.py's raw.npz: the passes of
+    the instance rendered alone when the image has several bodies, else those of the whole image."""
+    return (raw.get(f"amodal_index_{k}", raw["index"]) == k + 1,
+            raw.get(f"amodal_position_{k}", raw["position"]))
+
+
+def write_matte(flow_path, rho_path, frames: Path):
+    """Decode a calibration frame folder and write its flow and rho EXRs; returns (Matte, the folder's manifest)."""
+    from .decode import decode_folder
+    from .io import read_json, write_flow_exr, write_gray_exr
+
+    matte = decode_folder(frames)
+    man = read_json(Path(frames) / "manifest.json")
+    write_flow_exr(flow_path, matte.flow, matte.valid)
+    write_gray_exr(rho_path, np.clip(matte.rho, 0.0, 1.0))
+    return matte, man
+
+
+def rfa_entry(obj_id: int, screen_depth: float, ior: float, man: dict, matte, rho_samples: int, blender: str,
+              **renderer) -> dict:
+    """An instance's scene_rfa.json entry (docs/FORMATS.md); `renderer`: further renderer settings to record."""
+    code_samples = int(man.get("renderer", {}).get("code_samples", 1))
+    return {"obj_id": int(obj_id), "screen_depth_mm": float(screen_depth), "ior": float(ior), "code": man["code"],
+            "renderer": {"engine": "CYCLES", "blender": blender, "code_samples": code_samples,
+                         "rho_samples": int(rho_samples), "bsdf_code": "refraction", "bsdf_rho": "glass", **renderer},
+            "valid_px": int((matte.valid & matte.mask).sum())}
 
 
 # -------------------------------------------------------------------------------------------- JSONs
@@ -388,21 +412,37 @@ def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, 
 def _render_tasks(cfg, out: Path, models, tasks: list[Task], workers: int, chunk: int | None,
                   threads: int | None, progress: bool) -> float:
     """Render `tasks` in chunks on `workers` threads (one Blender process each); returns the seconds taken."""
+    renderer = Renderer(cfg, out, models, threads=worker_threads(workers, threads))
+    return run_chunks(renderer.render_chunk, chunked(tasks, workers, chunk), workers, f"render {cfg.name}", "img",
+                      progress)
+
+
+def worker_threads(workers: int, threads: int | None = None) -> int:
+    """CPU threads per Blender process: the machine's shared between the workers unless given."""
+    return threads if threads is not None else max(1, (os.cpu_count() or 1) // max(1, workers))
+
+
+def chunked(units: list, workers: int, chunk: int | None = None) -> list[list]:
+    """Units in chunks of `chunk` (default: up to 16, so that every worker gets work), one Blender process each."""
+    if chunk is None:
+        chunk = max(1, min(16, math.ceil(len(units) / max(1, workers) / 2)))
+    return [units[i:i + chunk] for i in range(0, len(units), chunk)]
+
+
+def run_chunks(work, chunks: list[list], workers: int, desc: str, unit: str, progress: bool = True,
+               weight=len) -> float:
+    """`work(chunk)` for every chunk on `workers` threads with a progress bar advanced by `weight(chunk)`; the
+    first failure cancels what has not started and is raised. Returns the seconds taken."""
     from tqdm import tqdm
 
-    cpus = os.cpu_count() or 1
-    threads = threads if threads is not None else max(1, cpus // max(1, workers))
-    if chunk is None:
-        chunk = max(1, min(16, math.ceil(len(tasks) / max(1, workers) / 2)))
-    chunks = [tasks[i:i + chunk] for i in range(0, len(tasks), chunk)]
-    renderer = Renderer(cfg, out, models, threads=threads)
     t0 = time.perf_counter()
-    bar = tqdm(total=len(tasks), desc=f"render {cfg.name}", unit="img", disable=not progress)
+    bar = tqdm(total=sum(weight(c) for c in chunks), desc=desc, unit=unit, disable=not progress)
     with cf.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        futs = [pool.submit(renderer.render_chunk, c) for c in chunks]
+        futs = {pool.submit(work, c): c for c in chunks}
         try:
             for f in cf.as_completed(futs):
-                bar.update(len(f.result()))
+                f.result()
+                bar.update(weight(futs[f]))
         except BaseException:
             for f in futs:
                 f.cancel()
