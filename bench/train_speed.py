@@ -1,8 +1,9 @@
 """Training iterations/s and inference ms per crop on the CPU: ResNet-18/34, 128 and 256 input, head widths 256/128/64.
 
-Synthetic tensors (the numbers measure the network, losses and Ranger, not the disk). Inference goes through
-reflow6d.infer.Predictor.predict on one box (crop + forward + pose decoding), batch 1, median of repeats.
-Prints a table and writes bench/results/train_speed.json. Target: <= 50 ms per crop at 256 on the 2-core machine.
+Synthetic tensors (the numbers measure the network, losses and Ranger, not the disk; bench_loader times the data
+loader apart). Inference goes through reflow6d.infer.Predictor.predict with its default runtime (ONNX Runtime on
+the CPU) on one box (crop + forward + pose decoding), batch 1, median of repeats; bench/infer_speed.py compares the
+ways of running the network. Prints a table and writes bench/results/train_speed.json.
 """
 from __future__ import annotations
 
@@ -68,6 +69,27 @@ def bench_train(cfg: Config, N, batch, iters):
         if i:  # the first iteration warms up allocators
             times.append(time.perf_counter() - t0)
     return 1.0 / statistics.median(times)
+
+
+def bench_loader(cfg: Config, data_root, batch, n_batches):
+    """Seconds per batch of the training data loader (reflow6d.train's DataLoader, data.num_workers workers) on a
+    BOP dataset with mattes: reading, crops, targets, augmentation. Median over n_batches after the first."""
+    from matting_render.bop import resolve_obj_ids
+    from reflow6d.data import BOPMatteDataset
+    from reflow6d.model import input_normalisation
+    from reflow6d.train import _batches, _make_loader
+
+    cfg.train.batch_size = batch
+    ds = BOPMatteDataset(data_root, resolve_obj_ids(data_root, []), cfg.data, cfg.model.n_regions,
+                         input_normalisation(cfg.model))
+    batches = _batches(*_make_loader(ds, cfg.train, 1, data_root))
+    times = []
+    for i in range(n_batches + 1):
+        t0 = time.perf_counter()
+        next(batches)
+        if i:
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
 
 
 def bench_infer(cfg: Config, N, repeats):

@@ -594,7 +594,7 @@ def _check_box_noise(detections, noises) -> None:
 
 def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="reflow6d", device="cpu",
                         targets_filename=bop.TARGETS_FILE, vsd=True, n_overlays=20, progress=True,
-                        box_noise: float = 0.0, box_seed: int = 0) -> tuple[dict, dict]:
+                        box_noise: float = 0.0, box_seed: int = 0, runtime: str = "auto") -> tuple[dict, dict]:
     """Predict with a checkpoint (or a list of them, one per object: `reflow6d train --per-object`) on a split,
     score it, and write metrics.json, metrics.md, the BOP results CSV and overlays under `out`. Boxes:
     `detections` (a BOP detections JSON), else the GT visible boxes jittered by `box_noise` with `box_seed`
@@ -614,7 +614,7 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
     scenes = bop.read_split(data, split)
     targets, _ = load_targets(data, split, scenes, targets_filename)
     dets = load_detections(detections) if detections else None
-    predictors = _predictors(checkpoints, device, infos, names, data)
+    predictors = _predictors(checkpoints, device, infos, names, data, runtime)
     jobs, boxes = target_boxes(data, scenes, targets, {int(o) for p in predictors for o in p.obj_ids}, dets,
                                box_noise, box_seed)
     runs = []
@@ -645,13 +645,13 @@ def _same_time_per_image(runs: list[list[dict]]) -> list[dict]:
     return [dict(e, time=total[(e["scene_id"], e["im_id"])]) for estimates in runs for e in estimates]
 
 
-def _predictors(checkpoints, device, infos, names, data) -> list:
+def _predictors(checkpoints, device, infos, names, data, runtime="auto") -> list:
     """One Predictor per checkpoint, each checked against the dataset's objects; no object in two of them."""
     from .infer import Predictor
 
     predictors, seen = [], {}
     for c in checkpoints:
-        p = Predictor.from_checkpoint(c, device=device)
+        p = Predictor.from_checkpoint(c, device=device, runtime=runtime)
         p.check_objects(infos, bop.models_info_path(data), names, bop.objects_yaml_path(data))
         for o in p.obj_ids:
             if int(o) in seen:
@@ -703,17 +703,19 @@ def box_comparison(rows: list[tuple[float, dict]]) -> str:
               help="Seed of --box-noise: the same seed gives the same boxes (every SIGMA scales the same draws).")
 @click.option("--method", default="reflow6d", show_default=True, help="METHOD part of METHOD_DATASET-test.csv.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
+@click.option("--runtime", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
+              help="The network in ONNX Runtime (onnx), PyTorch (torch) or auto, as `reflow6d predict --runtime`.")
 @click.option("--targets", "targets_filename", default="test_targets_bop19.json", show_default=True,
               help="Targets file in the dataset folder (used for split 'test').")
 @click.option("--no-vsd", is_flag=True, help="Skip VSD (no depth renders); AR_VSD and AR are then not reported.")
 @click.option("--overlays", "n_overlays", default=20, show_default=True, help="Number of overlay images to write.")
-def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, method, device, targets_filename,
-                 no_vsd, n_overlays):
+def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, method, device, runtime,
+                 targets_filename, no_vsd, n_overlays):
     """Run ReFlow6D on a split and score it with the BOP toolkit's metrics (AR, ADD(-S), keypoint MAE)."""
     noises = list(dict.fromkeys(float(x) for x in box_noise)) or [0.0]
     _check_box_noise(detections, noises)
-    kw = {"detections": detections, "method": method, "device": device, "targets_filename": targets_filename,
-          "vsd": not no_vsd, "n_overlays": n_overlays, "box_seed": box_seed}
+    kw = {"detections": detections, "method": method, "device": device, "runtime": runtime,
+          "targets_filename": targets_filename, "vsd": not no_vsd, "n_overlays": n_overlays, "box_seed": box_seed}
     if len(noises) == 1:
         _, paths = evaluate_checkpoint(data, split, list(checkpoint), out, box_noise=noises[0], **kw)
         click.echo(paths["metrics_md"].read_text())

@@ -6,8 +6,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
+import os
+import re
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -20,6 +24,12 @@ from matting_render.errors import InputError
 # Checkpoint fields that name its objects (written by reflow6d.train.save_checkpoint, checked by check_objects).
 OBJECT_FIELDS = ("obj_names", "models_info", "models_info_sha256")
 _UNCHECKED_WARNED: set = set()     # checkpoints already warned about (once per process)
+# Predictor(runtime=...): the ONNX export run by ONNX Runtime (CPU), or PyTorch eager (the reference, any device);
+# auto: onnx on the CPU (0.6-0.9x eager's time, bench/infer_speed.py) where onnxruntime imports, else torch
+RUNTIMES = ("auto", "torch", "onnx")
+# network outputs that predict() returns or decodes the pose from (R_allo is recomputed from rot6d)
+POSE_KEYS = ("mask", "flow", "rho", "xyz", "rot6d", "site")
+ONNX_EXPORT_VERSION = 1            # part of the cache file's key: bump when the exported graph changes
 
 
 def _canonical(x):
@@ -73,22 +83,176 @@ def _entry_diff(a: dict, b: dict) -> list[str]:
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
+# ------------------------------------------------------------------------------------------------ runtimes
+def torch_network(model):
+    """The network as Predictor runs it with runtime torch: eager under inference_mode with NHWC (channels_last)
+    convolutions, which oneDNN runs faster than NCHW; weights unchanged (BatchNorm folding, TorchScript freezing:
+    no measurable gain, bench/infer_speed.py)."""
+    import torch
+
+    model.eval().to(memory_format=torch.channels_last)
+
+    def run(img, coord, obj_index) -> dict:
+        with torch.inference_mode():
+            return model(img.contiguous(memory_format=torch.channels_last), coord, obj_index)
+    return run
+
+
+def resolve_runtime(runtime: str, device) -> str:
+    """`runtime` (RUNTIMES) on `device` -> torch or onnx; InputError for an unknown one or onnx off the CPU."""
+    if runtime not in RUNTIMES:
+        raise InputError("--runtime", f"unknown runtime {runtime!r} (one of {', '.join(RUNTIMES)})")
+    if runtime == "auto":
+        if str(device) != "cpu":
+            return "torch"
+        try:
+            _import_onnxruntime()
+        except InputError:
+            return "torch"
+        return "onnx"
+    if runtime == "onnx" and str(device) != "cpu":
+        raise InputError("--runtime onnx", f"runs on the CPU only, not on --device {device}")
+    return runtime
+
+
+def _example_inputs(input_res: int, batch: int = 2):
+    import torch
+
+    n = input_res // 4
+    return (torch.zeros(batch, 3, input_res, input_res), torch.zeros(batch, 2, n, n),
+            torch.zeros(batch, dtype=torch.long))
+
+
+def export_onnx(model, input_res: int, f) -> tuple[str, ...]:
+    """Write the network (eval) as ONNX to `f` (a path or a file object), batch size dynamic, with torch's
+    TorchScript-based exporter (it needs the onnx package; the dynamo exporter would also need onnxscript).
+    Outputs: the POSE_KEYS the network has. Returns them."""
+    import torch
+
+    from .model import PoseOutputs
+
+    args = _example_inputs(input_res)
+    model.eval()
+    with torch.no_grad():
+        keys = tuple(k for k in POSE_KEYS if k in model(*args))
+    names = ["img", "coord", "obj_index"]
+    with warnings.catch_warnings():   # the exporter's deprecation notice and tracer warnings
+        warnings.simplefilter("ignore")
+        # an eval wrapper: the exporter restores the wrapper's mode afterwards, recursively
+        torch.onnx.export(PoseOutputs(model, keys).eval(), args, f, dynamo=False, input_names=names,
+                          output_names=list(keys), dynamic_axes={k: {0: "batch"} for k in (*names, *keys)},
+                          opset_version=17)
+    return keys
+
+
+def _import_onnxruntime():
+    try:
+        import onnx  # noqa: F401 -- torch.onnx.export needs it
+        import onnxruntime
+    except ImportError as e:
+        raise InputError("--runtime onnx", f"needs onnxruntime and onnx ({e}; pinned in requirements.txt, "
+                                           "`make setup` installs them)") from None
+    return onnxruntime
+
+
+def onnx_session(source, threads: int, spinning: bool = False):
+    """An ONNX Runtime CPU session on `source` (a file or the model's bytes), all graph optimisations on.
+    spinning False: idle threads sleep instead of busy-waiting (a shared CPU, bench/infer_speed.py)."""
+    ort = _import_onnxruntime()
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    return ort.InferenceSession(source, so, providers=["CPUExecutionProvider"])
+
+
+def onnx_cache_file(checkpoint) -> Path:
+    """Where the ONNX export of `checkpoint` is kept: beside it (the temp dir where that folder is read-only), named
+    by the checkpoint's sha256, torch's version and ONNX_EXPORT_VERSION, so a changed checkpoint is exported anew."""
+    import torch
+
+    checkpoint = Path(checkpoint)
+    h = hashlib.sha256(f"{ONNX_EXPORT_VERSION} {torch.__version__} ".encode())
+    with open(checkpoint, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    folder = checkpoint.parent
+    if not os.access(folder, os.W_OK):
+        folder = Path(tempfile.gettempdir()) / "reflow6d-onnx"
+    return folder / f"{checkpoint.name}.{h.hexdigest()[:12]}.onnx"
+
+
+def _write_onnx_cache(model, input_res: int, cache: Path) -> None:
+    """Export into `cache` (written whole, then renamed into place) and remove older exports of the checkpoint."""
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_name(f".{cache.name}.{os.getpid()}.tmp")
+    try:
+        export_onnx(model, input_res, str(tmp))
+        os.replace(tmp, cache)
+    finally:
+        tmp.unlink(missing_ok=True)
+    stem = re.escape(cache.name.rsplit(".", 2)[0])
+    for old in cache.parent.iterdir():
+        if old != cache and re.fullmatch(rf"{stem}\.[0-9a-f]{{12}}\.onnx", old.name):
+            old.unlink(missing_ok=True)
+
+
+class OnnxNetwork:
+    """The network exported to ONNX (cached in `cache` when given, else in memory) and run by ONNX Runtime on the
+    CPU; called like torch_network's function, it returns the same outputs as torch tensors."""
+
+    def __init__(self, model, input_res: int, cache: Path | None = None, threads: int | None = None):
+        import torch
+
+        _import_onnxruntime()
+        if cache is None:
+            buf = io.BytesIO()
+            export_onnx(model, input_res, buf)
+            source = buf.getvalue()
+        else:
+            if not cache.is_file():
+                _write_onnx_cache(model, input_res, cache)
+            source = str(cache)
+        self.session = onnx_session(source, threads or torch.get_num_threads())
+        self.inputs = [i.name for i in self.session.get_inputs()]   # the exporter drops inputs the graph ignores
+        self.keys = [o.name for o in self.session.get_outputs()]
+
+    def __call__(self, img, coord, obj_index) -> dict:
+        import torch
+
+        from .geometry import rot6d_to_matrix
+
+        feed = {"img": img.contiguous().numpy(), "coord": coord.numpy(), "obj_index": obj_index.numpy()}
+        out = dict(zip(self.keys, map(torch.from_numpy, self.session.run(None, {k: feed[k] for k in self.inputs}))))
+        out["R_allo"] = rot6d_to_matrix(out["rot6d"])
+        return out
+
+
 class Predictor:
     """Holds one model; `predict` runs all boxes of an image as one batch."""
 
     def __init__(self, model, cfg, obj_ids, device="cpu", t_unit: float = 1000.0, objects: dict | None = None,
-                 path=None):
+                 path=None, runtime: str = "auto"):
         self.model, self.cfg, self.obj_ids = model, cfg, [int(o) for o in obj_ids]
         self.device, self.t_unit = device, t_unit
         self.objects = dict(objects or {})     # the checkpoint's OBJECT_FIELDS ({} for an old checkpoint)
         self.path = path                       # the checkpoint file, to name in messages
-        import torch
-
-        # NHWC convolutions: about 1.4x faster on the CPU (oneDNN) and on tensor cores; weights are unchanged
-        self.model.eval().to(memory_format=torch.channels_last)
+        self.runtime = resolve_runtime(runtime, device)
+        # the network as predict() runs it: outputs within 1e-4 of eager's (tests/test_infer_speed_paths.py)
+        self.network = torch_network(model)
+        if self.runtime == "onnx":
+            try:
+                self.network = OnnxNetwork(model, cfg.data.input_res, onnx_cache_file(path) if path else None)
+            except Exception as e:  # noqa: BLE001 -- auto: a network the exporter cannot take runs in PyTorch
+                if runtime != "auto":
+                    raise
+                print(f"warning: ONNX export failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                      "running the network in PyTorch", file=sys.stderr)
+                self.runtime = "torch"
 
     @classmethod
-    def from_checkpoint(cls, path, device: str = "cpu") -> Predictor:
+    def from_checkpoint(cls, path, device: str = "cpu", runtime: str = "auto") -> Predictor:
+        """The checkpoint's network, run by `runtime` (RUNTIMES; onnx: exported once into onnx_cache_file)."""
 
         from .config import config_from_checkpoint
         from .model import ReFlow6D
@@ -110,7 +274,7 @@ class Predictor:
                                    "(head, class-aware outputs): retrain it") from None
         model.to(device)
         p = cls(model, cfg, st["obj_ids"], device, float(st.get("t_unit", 1000.0)),
-                {k: st[k] for k in OBJECT_FIELDS if k in st}, path)
+                {k: st[k] for k in OBJECT_FIELDS if k in st}, path, runtime)
         p.iteration = int(st.get("iteration", 0))
         return p
 
@@ -181,9 +345,9 @@ class Predictor:
         img = f([c[0] for c in crops])
         B = len(boxes)
         Kt = torch.as_tensor(np.asarray(K, np.float64), dtype=torch.float32, device=self.device).expand(B, 3, 3)
+        out = self.network(img, f(coords), torch.tensor([self.obj_ids.index(int(o)) for o in obj_ids],
+                                                        device=self.device))
         with torch.inference_mode():
-            out = self.model(img.contiguous(memory_format=torch.channels_last), f(coords),
-                             torch.tensor([self.obj_ids.index(int(o)) for o in obj_ids], device=self.device))
             R, t = decode_pose(out, Kt, f([c[1] for c in crops]), f([c[3] for c in crops]),
                                f([np.float64(c[2]) for c in crops]), n, self.t_unit)
         dt = (time.perf_counter() - t0) / B

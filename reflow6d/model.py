@@ -459,6 +459,19 @@ class ReFlow6D(nn.Module):
         return out
 
 
+# ------------------------------------------------------------------------------------------------ inference
+class PoseOutputs(nn.Module):
+    """The network with the outputs named by `keys` as a tuple, for exporters that need fixed outputs (ONNX)."""
+
+    def __init__(self, net: nn.Module, keys):
+        super().__init__()
+        self.net, self.keys = net, tuple(keys)
+
+    def forward(self, img, coord, obj_index):
+        out = self.net(img, coord, obj_index)
+        return tuple(out[k] for k in self.keys)
+
+
 def decode_pose(out: dict, K, center, box_wh, side, map_res: int, t_unit: float):
     """Network outputs -> egocentric R (B,3,3) and t (B,3) in mm (t_unit: mm per SITE length unit)."""
     t = geometry.site_decode(out["site"], K, center, box_wh, side, map_res) * t_unit

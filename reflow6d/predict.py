@@ -93,7 +93,11 @@ def _jobs(bbox, detections, obj, predictor_objs) -> list[tuple[int, list, float 
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Output folder: poses.json and overlay.png.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
-def predict_cmd(checkpoint, image, camera, bbox, detections, obj, models_info, out, device):
+@click.option("--runtime", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
+              help="onnx: the network exported to ONNX (on first use, into CHECKPOINT.<hash>.onnx beside the "
+                   "checkpoint) and run by ONNX Runtime, CPU only; torch: PyTorch eager; auto: onnx on the CPU, "
+                   "else torch. Outputs agree to 1e-4; onnx is the faster on the CPU (bench/infer_speed.py).")
+def predict_cmd(checkpoint, image, camera, bbox, detections, obj, models_info, out, device, runtime):
     """Estimate the 6D pose (R, t in mm, OpenCV camera) of each boxed object in one RGB image."""
     from .evaluate import BLUE, draw_boxes
     from .infer import Predictor
@@ -106,7 +110,7 @@ def predict_cmd(checkpoint, image, camera, bbox, detections, obj, models_info, o
         rgb = np.clip(rgb.astype(np.float64) / (65535.0 if rgb.dtype == np.uint16 else 1.0) * 255, 0, 255)
         rgb = rgb.astype(np.uint8)
     info = bop.read_int_keyed(models_info) if models_info else {}
-    predictor = Predictor.from_checkpoint(checkpoint, device=device)
+    predictor = Predictor.from_checkpoint(checkpoint, device=device, runtime=runtime)
     if models_info:
         predictor.check_objects(info, models_info)
     jobs = _jobs(bbox, detections, obj, [int(o) for o in predictor.obj_ids])

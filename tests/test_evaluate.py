@@ -219,7 +219,7 @@ class OraclePredictor:
     obj_ids = (1, 2)
 
     @classmethod
-    def from_checkpoint(cls, path, device="cpu"):
+    def from_checkpoint(cls, path, device="cpu", runtime="torch"):
         return cls()
 
     def check_objects(self, infos, models_info_path, names=None, names_path=None):
