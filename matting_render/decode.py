@@ -10,6 +10,7 @@ than guessed. Noise-free frames (renders) have a noise estimate of exactly 0: th
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import click
 import numpy as np
 
 from .errors import InputError
-from .graycode import CodeSpace, gray_decode
+from .graycode import CodeSpace
 from .io import read_exr, read_image, read_json, to_unit_float
 from .manifest import check_manifest
 
@@ -60,16 +61,6 @@ def bits_to_int(bits: np.ndarray) -> np.ndarray:
     return (bits.astype(np.int64) * weights).sum(axis=0)
 
 
-def decode_codes(pos: np.ndarray, neg: np.ndarray, signal: np.ndarray, min_contrast: float,
-                 noise_floor: np.ndarray | float = 0.0, live: np.ndarray | bool = True):
-    """Gray bits of one axis -> (binary code, trusted). pos/neg/signal: (bits, h, w), most significant first;
-    noise_floor: (bits, h, w) the least |pos - neg| that noise cannot fake; live: (bits, h, w) where the bit's
-    pattern stands out of the noise around the pixel at all."""
-    diff = pos - neg
-    trusted = ((np.abs(diff) >= np.maximum(min_contrast * signal, noise_floor)) & live).all(axis=0)
-    return gray_decode(bits_to_int(diff > 0)), trusted
-
-
 def capture_files(man: dict, entry, what: str) -> list[str]:
     """File names of one frame entry ('file' of a frame, 'white', 'black'): a name, or a list of `captures` names
     (repeated captures of the same pattern, averaged; docs/FORMATS.md)."""
@@ -89,12 +80,59 @@ def captured(man: dict, frames: dict[str, np.ndarray], entry, what: str) -> np.n
     return frames[names[0]][None] if len(names) == 1 else np.stack([frames[n] for n in names])
 
 
+@functools.cache
+def median_network(n: int) -> list[tuple[int, int, bool, bool]]:
+    """Compare-exchange steps (i, j, min to i needed, max to j needed) that sort the middle wire(s) of n: Batcher's
+    odd-even merge sort over the next power of two (wires past n hold +inf: their steps drop out), pruned to what
+    the middle wires depend on."""
+    m, pairs, p = 1 << max(0, (n - 1).bit_length()), [], 1
+    while p < m:
+        k = p
+        while k >= 1:
+            for j in range(k % p, m - k, 2 * k):
+                pairs += [(i + j, i + j + k) for i in range(min(k, m - j - k))
+                          if (i + j) // (2 * p) == (i + j + k) // (2 * p) and i + j + k < n]
+            k //= 2
+        p *= 2
+    need, steps = {n // 2, (n - 1) // 2}, []
+    for a, b in reversed(pairs):
+        if a in need or b in need:
+            steps.append((a, b, a in need, b in need))
+            need |= {a, b}
+    return steps[::-1]
+
+
+def median0(planes: np.ndarray, block: int = 1 << 14) -> np.ndarray:
+    """np.median(planes, axis=0), the same to the bit (NaN where any value is NaN), about 8x faster: np.median
+    partitions pixel by pixel; a median network runs whole blocks of pixels, small enough to stay in the CPU cache."""
+    n, flat = len(planes), planes.reshape(len(planes), -1)
+    out = np.empty(flat.shape[1], planes.dtype)
+    for s in range(0, flat.shape[1], block):
+        w = [flat[i, s:s + block].copy() for i in range(n)]
+        spare = np.empty_like(w[0])
+        for a, b, lo, hi in median_network(n):
+            if lo and hi:
+                np.minimum(w[a], w[b], out=spare)
+                np.maximum(w[a], w[b], out=w[b])
+                w[a], spare = spare, w[a]
+            else:
+                np.minimum(w[a], w[b], out=w[a]) if lo else np.maximum(w[a], w[b], out=w[b])
+        # as numpy's mean of the middle one or two: summed from 0 (so -0 comes out +0), then halved
+        mid = np.add(w[(n - 1) // 2], 0.0, out=out[s:s + block])
+        if n % 2 == 0:
+            np.divide(np.add(mid, w[n // 2], out=mid), 2, out=mid)
+    return out.reshape(planes.shape[1:])
+
+
 def box_mean(planes: np.ndarray, size: int) -> np.ndarray:
     """Mean of each (h, w) plane over size x size pixels (of non-negative planes: never below 0)."""
     import cv2
 
+    out = np.empty_like(planes)   # cv2 writes into dst only when it has the right type
+    for p, o in zip(planes, out):
+        cv2.blur(p, (size, size), dst=o, borderType=cv2.BORDER_REFLECT)
     # cv2's running sums leave -1e-9 where a plane is all zeros: clamp, so that sqrt never gives NaN
-    return np.maximum(np.stack([cv2.blur(p, (size, size), borderType=cv2.BORDER_REFLECT) for p in planes]), 0.0)
+    return np.maximum(out, 0.0, out=out)
 
 
 def bit_noise(pos: np.ndarray, neg: np.ndarray, base: np.ndarray, spread: np.ndarray | None = None,
@@ -107,13 +145,18 @@ def bit_noise(pos: np.ndarray, neg: np.ndarray, base: np.ndarray, spread: np.nda
     a black/white one. But at most twice the pixel's median over the bits: a camera's gamma curve adds to half-lit
     bits a residual that is not noise. `spread`: (pairs, h, w) variance of pos + neg between repeated captures,
     used instead."""
+    return residual_noise(pos + neg - base if spread is None else None, spread, size)
+
+
+def residual_noise(resid: np.ndarray | None, spread: np.ndarray | None = None, size: int = 7) -> np.ndarray:
+    """bit_noise from the residuals pos + neg - base, (pairs, h, w), or from `spread` (then resid is unused).
+    Overwrites resid."""
     if spread is None:
-        r = pos + neg - base
-        if not r.any():   # exact frames (renders): no noise, and no median over every pixel to find that out
-            return np.zeros_like(r)
-        spread = np.square(r - np.median(r, axis=0))
-    sigma = np.sqrt(box_mean(spread.astype(np.float32), size))
-    return np.minimum(sigma, 2 * np.median(sigma, axis=0))
+        if not resid.any():   # exact frames (renders): no noise, and no median over every pixel to find that out
+            return np.zeros_like(resid)
+        spread = np.square(np.subtract(resid, median0(resid), out=resid), out=resid)
+    sigma = np.sqrt(box_mean(spread.astype(np.float32, copy=False), size))
+    return np.minimum(sigma, 2 * median0(sigma), out=sigma)
 
 
 def lit_directly(lum: np.ndarray, min_fill: float) -> np.ndarray:
@@ -154,59 +197,181 @@ def consistent(codes: dict, trusted: np.ndarray, shaky: np.ndarray, subpixel: in
     return trusted & (keep | ~shaky)
 
 
+class PatternFrames:
+    """A manifest's frames, read by image rows: each pattern's level (luminance, or its channel when packed,
+    averaged over captures) and white and black are computed when a block of rows is read, and never kept."""
+
+    def __init__(self, man: dict, frames: dict[str, np.ndarray]):
+        where = man.get("_path", "manifest.json")
+        self.frames, self.packed, self.cs = frames, man["packed"], CodeSpace.from_dict(man["code"])
+        if self.cs.kind != "gray":
+            raise InputError(where, f"decoder expects Gray codes, manifest says {self.cs.kind}")
+        self.white = capture_files(man, man["white"], "white")
+        self.black = capture_files(man, man["black"], "black") if man.get("black") else None
+        self.at, chan, signal_chan, self.repeated = {}, {}, {}, True   # repeated: every frame has several captures
+        for i, fr in enumerate(man["frames"]):
+            names = capture_files(man, fr["file"], f"frames[{i}].file")
+            self.repeated &= len(names) > 1
+            for ch, (axis, bit, inv) in enumerate(fr["patterns"]):
+                self.at[(axis, int(bit), int(inv))] = names, ch
+                chan[(axis, int(bit), int(inv))] = signal_chan[(axis, int(bit))] = ch if self.packed else 0
+        cs = self.cs
+        self.order = [(axis, b) for axis, bits in (("x", cs.bits_x), ("y", cs.bits_y)) for b in reversed(range(bits))]
+        missing = [(axis, b, inv) for axis, b in self.order for inv in (0, 1) if (axis, b, inv) not in chan]
+        if missing:
+            raise InputError(where, f"no frame holds pattern {missing[0]}")
+        # per pair: the channels of its white/black level (P's, inverse's) and of its signal (the later of the two)
+        self.pair_chans = [(chan[(axis, b, 0)], chan[(axis, b, 1)]) for axis, b in self.order]
+        self.sig = [signal_chan[key] for key in self.order]
+        self.shape = frames[self.white[0]].shape[:2]
+        self.recent = {}   # packed: the last two frames read (a pair spans two at most), split into channels
+
+    def stack(self, names: list[str], rows: slice) -> np.ndarray:
+        """The captures of one entry over image rows `rows`, (captures, rows, w, 3) (a view for one capture)."""
+        return self.frames[names[0]][None, rows] if len(names) == 1 else np.stack([self.frames[n][rows] for n in names])
+
+    def white_black(self, rows: slice):
+        """(white, black) over `rows`, each with its level per channel (luminance unpacked)."""
+        white = self.stack(self.white, rows).mean(axis=0)   # pixel by pixel as the whole frames' mean
+        black = self.stack(self.black, rows).mean(axis=0) if self.black else np.zeros_like(white)
+        chans = range(3) if self.packed else [0]
+        levels = [(np.ascontiguousarray(white[..., c]), np.ascontiguousarray(black[..., c])) if self.packed
+                  else (white @ LUMA, black @ LUMA) for c in chans]
+        return white, black, levels
+
+    def level(self, key, rows: slice):
+        """(the level of pattern (axis, bit, inverse) over `rows`, the variance of that mean or None: one capture)."""
+        names, ch = self.at[key]
+        if self.packed and len(names) == 1:   # each frame read from memory once, not once per channel
+            tag = (names[0], rows.start, rows.stop)
+            if tag not in self.recent:
+                import cv2
+
+                block = self.frames[names[0]][rows]
+                self.recent[tag] = [cv2.extractChannel(block, c) if block.flags.c_contiguous   # a little faster
+                                    else np.ascontiguousarray(block[..., c]) for c in range(block.shape[-1])]
+                if len(self.recent) > 2:
+                    del self.recent[next(iter(self.recent))]
+            return self.recent[tag][ch], None
+        # a row block's level is bit for bit that rows of the whole frame's (numpy's matmul goes row by row)
+        stack = self.stack(names, rows)
+        lv = stack[..., ch] if self.packed else stack @ LUMA
+        return (lv[0], None) if len(lv) == 1 else (lv.mean(axis=0), lv.var(axis=0, ddof=1) / len(lv))
+
+
+@dataclass
+class Noise:
+    """Kept for noisy frames, per pair (most significant first): P - inverse(P) and the residual
+    P + inverse(P) - base, or (repeated captures: is_spread) the variance of P + inverse(P)."""
+
+    diff: np.ndarray
+    resid: np.ndarray
+    is_spread: bool
+
+
+BLOCK_PIXELS = 1 << 15   # per row block of an exact decode: its working planes stay in the CPU cache
+
+
+def gray_pass(pf: PatternFrames, base: list, rows: slice, noise: Noise | None = None):
+    """One pass over the pattern pairs (most significant bit first) in image rows `rows`, each frame read once ->
+    ({"x", "y"}: int32 texel index, {signal channel: the least |P - inverse(P)| over its bits}). The binary code is
+    the running XOR of the Gray bits, gathered 8 bits to a uint8 plane. Without `noise`: None at the first residual
+    P + inverse(P) - base not exactly 0 (renders: never; `base` free of inf); with it, every pair's difference and
+    residual (variance of repeated captures) is kept there."""
+    planes, least = {}, {}
+    for k, (axis, b) in enumerate(pf.order):
+        (p, var_p), (n, var_n) = pf.level((axis, b, 0), rows), pf.level((axis, b, 1), rows)
+        if not k:
+            tmp, gray = np.empty(p.shape, np.result_type(p, n)), np.empty(p.shape, bool)
+        if noise is None:
+            if np.not_equal(np.add(p, n, out=tmp), base[k], out=gray).any():   # base finite: residual != 0
+                return None
+            diff = np.subtract(p, n, out=tmp)
+        else:
+            if noise.is_spread:
+                np.add(var_p, var_n, out=noise.resid[k])
+            else:
+                np.subtract(np.add(p, n, out=noise.resid[k]), base[k], out=noise.resid[k])
+            diff = np.subtract(p, n, out=noise.diff[k])
+        if not k or pf.order[k - 1][0] != axis:
+            run = np.zeros(p.shape, np.uint8)   # the binary bit: Gray bits XORed from the most significant down
+        np.bitwise_xor(run, np.greater(diff, 0, out=gray).view(np.uint8), out=run)
+        mag = np.abs(diff, out=tmp)
+        if (axis, b // 8) in planes:
+            acc = planes[(axis, b // 8)]
+            acc += acc
+            acc += run
+        else:
+            planes[(axis, b // 8)] = run.copy()
+        if pf.sig[k] in least:
+            np.minimum(least[pf.sig[k]], mag, out=least[pf.sig[k]])
+        else:
+            least[pf.sig[k]] = mag.copy()
+    codes = {}
+    for (axis, _), plane in sorted(planes.items(), reverse=True):   # most significant 8 bits first
+        codes[axis] = plane.astype(np.int32) if axis not in codes else np.bitwise_or(codes[axis] << 8, plane)
+    return codes, least
+
+
+def decode_rows(pf: PatternFrames, rows: slice, opts: DecodeOptions, out: dict, noise: Noise | None = None) -> bool:
+    """Image rows `rows` into `out`: "lum" (white - black luminance), "x", "y" (texel index) and "trusted" as far as
+    no neighbours and no noise estimate are needed: white - black >= min_signal, every bit |P - inverse(P)| >=
+    min_contrast (white - black) of its channel, the code inside the code space. Without `noise`: False (and
+    nothing trustworthy written) where a residual is not exactly 0 or white + black has an inf; see gray_pass."""
+    white, black, wb = pf.white_black(rows)
+    bases = {cc: (sum(wb[cc[0]]) + sum(wb[cc[1]])) / 2 for cc in set(pf.pair_chans)}   # one plane unpacked
+    if noise is None and any(np.isinf(base).any() for base in bases.values()):
+        return False
+    found = gray_pass(pf, [bases[cc] for cc in pf.pair_chans], rows, noise)
+    if found is None:
+        return False
+    codes, least = found
+    lum = (white - black) @ LUMA
+    trusted = lum >= np.maximum(opts.min_signal, 0.0)
+    for c, mag in least.items():   # the least over the bits: every bit |P - inverse(P)| >= min_contrast (w - b)
+        trusted &= mag >= opts.min_contrast * np.maximum(np.subtract(*wb[c]), 0.0)
+    trusted &= (codes["x"] < pf.cs.cols) & (codes["y"] < pf.cs.rows)
+    for key, a in (("lum", lum), ("trusted", trusted), ("x", codes["x"]), ("y", codes["y"])):
+        if key not in out:
+            out[key] = np.empty(pf.shape, a.dtype)
+        out[key][rows] = a
+    return True
+
+
+def noise_tests(noise: Noise, lum: np.ndarray, opts: DecodeOptions):
+    """Noisy frames: (trusted: white - black well above the noise, every bit several sigma out of it and its
+    pattern alive around the pixel; shaky: some bit under sure_k sigma), or None when the estimate is 0 anyway."""
+    sigma = residual_noise(None, noise.resid) if noise.is_spread else residual_noise(noise.resid)
+    if not sigma.any():
+        return None
+    ok = lum >= np.maximum(opts.min_signal, opts.signal_k * median0(sigma))
+    shaky = np.zeros_like(ok)
+    for d, s in zip(noise.diff, sigma):
+        mag = np.abs(d)
+        ok &= mag >= opts.noise_k * s
+        ok &= np.sqrt(box_mean(np.square(d)[None], 7)[0]) >= opts.live_k * s   # not blurred out
+        shaky |= mag < opts.sure_k * s   # noise could have flipped it
+    return ok, shaky
+
+
 def read_codes(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions()):
     """Frames -> (code space, {"x", "y"}: texel index per roi pixel, trusted: every bit of both axes readable above
-    noise and a neighbour agrees, white - black luminance per roi pixel)."""
-    where = man.get("_path", "manifest.json")
-    cs = CodeSpace.from_dict(man["code"])
-    if cs.kind != "gray":
-        raise InputError(where, f"decoder expects Gray codes, manifest says {cs.kind}")
-    white = captured(man, frames, man["white"], "white").mean(axis=0)
-    black = captured(man, frames, man["black"], "black").mean(axis=0) if man.get("black") else np.zeros_like(white)
-
-    def level(img, ch):  # packed: each pattern has its own channel (and white/black level); else luminance
-        return img[..., ch] if man["packed"] else img @ LUMA
-
-    wb = [(level(white, c), level(black, c)) for c in (range(3) if man["packed"] else [0])]   # per channel
-    value, spread, chan, signal_chan = {}, {}, {}, {}
-    for i, fr in enumerate(man["frames"]):
-        stack = captured(man, frames, fr["file"], f"frames[{i}].file")
-        for ch, (axis, bit, inv) in enumerate(fr["patterns"]):
-            key, lv = (axis, int(bit), int(inv)), level(stack, ch)
-            value[key] = lv[0] if len(lv) == 1 else lv.mean(axis=0)
-            if len(lv) > 1:
-                spread[key] = lv.var(axis=0, ddof=1) / len(lv)   # variance of the mean
-            chan[key] = signal_chan[(axis, int(bit))] = ch if man["packed"] else 0   # signal: the later of a pair
-    order = [(axis, b) for axis, bits in (("x", cs.bits_x), ("y", cs.bits_y)) for b in reversed(range(bits))]
-    missing = [(axis, b, inv) for axis, b in order for inv in (0, 1) if (axis, b, inv) not in value]
-    if missing:
-        raise InputError(where, f"no frame holds pattern {missing[0]}")
-
-    def pairs(d, inv):
-        return np.stack([d[(axis, b, inv)] for axis, b in order])
-
-    pos, neg = pairs(value, 0), pairs(value, 1)
-    var = pairs(spread, 0) + pairs(spread, 1) if len(spread) == len(value) else None   # every frame repeated
-    base = np.stack([sum(wb[chan[(axis, b, 0)]]) + sum(wb[chan[(axis, b, 1)]]) for axis, b in order]) / 2
-    sigma = bit_noise(pos, neg, base, var)
-    noisy = bool(sigma.any())   # renders: exactly 0, and the contrast test alone decides
-    diff = pos - neg
-    live = np.sqrt(box_mean(np.square(diff), 7)) >= opts.live_k * sigma if noisy else True   # not blurred out
-    lum = (white - black) @ LUMA
-    trusted = lum >= np.maximum(opts.min_signal, opts.signal_k * np.median(sigma, axis=0) if noisy else 0.0)
+    noise and a neighbour agrees, white - black luminance per roi pixel). Exact frames (renders) are decoded in row
+    blocks that stay in the CPU cache, each frame read once; noisy ones (photos) whole, keeping what the noise
+    estimate needs."""
+    pf, out, noise = PatternFrames(man, frames), {}, None
+    step = max(1, BLOCK_PIXELS // pf.shape[1])
+    if pf.repeated or not all(decode_rows(pf, slice(y, y + step), opts, out) for y in range(0, pf.shape[0], step)):
+        dtype = pf.level((*pf.order[0], 0), slice(0, 1))[0].dtype   # of the levels (float32 frames: float32)
+        noise = Noise(*np.empty((2, len(pf.order)) + pf.shape, dtype), pf.repeated)
+        decode_rows(pf, slice(None), opts, out, noise)
+    codes, trusted, lum = {"x": out["x"], "y": out["y"]}, out["trusted"], out["lum"]
     trusted &= lit_directly(lum, opts.min_fill)
-    signal = np.stack([np.maximum(np.subtract(*wb[signal_chan[(axis, b)]]), 0.0) for axis, b in order])
-    codes, i = {}, 0
-    for axis, bits, n in (("x", cs.bits_x, cs.cols), ("y", cs.bits_y, cs.rows)):
-        axis_live = live[i:i + bits] if noisy else True
-        codes[axis], ok = decode_codes(pos[i:i + bits], neg[i:i + bits], signal[i:i + bits], opts.min_contrast,
-                                       opts.noise_k * sigma[i:i + bits], axis_live)
-        trusted &= ok & (codes[axis] < n)
-        i += bits
-    if noisy:
-        shaky = (np.abs(diff) < opts.sure_k * sigma).any(axis=0)   # noise could have flipped a bit
-        trusted = consistent(codes, trusted, shaky, cs.subpixel, opts.max_jump)
-    return cs, codes, trusted, lum
+    tests = noise_tests(noise, lum, opts) if noise is not None else None
+    if tests is not None:
+        trusted &= tests[0]
+        trusted = consistent(codes, trusted, tests[1], pf.cs.subpixel, opts.max_jump)
+    return pf.cs, codes, trusted, lum
 
 
 def apply_homography(H: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -288,17 +453,17 @@ def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = Decod
     cs, codes, trusted, lum = read_codes(man, frames, opts)
     W, H = int(man["width"]), int(man["height"])
     x0, y0, x1, y1 = man["roi"]
-    v, u = np.mgrid[y0:y1, x0:x1]
-    if reference is None:
-        qx, qy = cs.landing(codes["x"]), cs.landing(codes["y"])
+    if reference is None:   # per texel index once, then looked up
+        qx, qy = (cs.landing(np.arange(1 << bits))[codes[axis]] for axis, bits in (("x", cs.bits_x), ("y", cs.bits_y)))
     else:
         qx, qy = reference.to_image(codes["x"], codes["y"])
-    flow_roi = np.stack([qx - u, qy - v], -1).astype(np.float32)
+    flow_roi = [np.subtract(q, t, out=np.empty(q.shape, np.float32), casting="same_kind")   # float64, then rounded
+                for q, t in ((qx, np.arange(x0, x1)), (qy, np.arange(y0, y1)[:, None]))]
 
     # Without a silhouette frame (photos), the object is where the code moved or could not be read.
     if mask is None:
         if reference is None:
-            mask = ~trusted | (np.abs(flow_roi) > 0.5 / cs.subpixel).any(-1)
+            mask = ~trusted | (np.abs(flow_roi[0]) > 0.5 / cs.subpixel) | (np.abs(flow_roi[1]) > 0.5 / cs.subpixel)
         else:
             moved = np.maximum(np.abs(codes["x"] - reference.codes["x"]), np.abs(codes["y"] - reference.codes["y"]))
             mask = reference.trusted & (~trusted | (moved >= 2))
@@ -312,7 +477,9 @@ def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = Decod
         matte.valid[:] = False   # outside the roi nothing was calibrated
     matte.mask[y0:y1, x0:x1] = mask
     matte.valid[y0:y1, x0:x1] = valid_roi
-    matte.flow[y0:y1, x0:x1] = np.where((mask & valid_roi)[..., None], flow_roi, 0.0)
+    inside = mask & valid_roi
+    for c, f in enumerate(flow_roi):   # 0 elsewhere (Matte.empty)
+        np.copyto(matte.flow[y0:y1, x0:x1, c], f, where=inside)
     if rho is None and reference is not None:
         rho = np.maximum(lum, 0.0) / np.maximum(reference.signal, 1e-6)
     if rho is not None:
