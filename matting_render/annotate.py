@@ -30,6 +30,7 @@ import numpy as np
 from . import bop
 from .config import RenderConfig, SceneConfig
 from .errors import InputError
+from .models import check_watertight, closed_surface, open_edge_count
 
 RECORDS = ".annotate"                      # per-image records, inside each scene folder
 OUTPUTS = ("flow", "rho", "xyz", "mask_matte")
@@ -112,33 +113,17 @@ def find_model(root, models_dir, obj_id: int) -> Path | None:
     return next((p for p in (f / model_name(obj_id) for f in model_folders(root, models_dir)) if p.is_file()), None)
 
 
-def closed_surface(mesh):
-    """The mesh with vertices merged by position only: vertices split for shading (creases, normals) do not
-    open a surface that is closed."""
-    import trimesh
-
-    m = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
-    m.merge_vertices(merge_tex=True, merge_norm=True)
-    return m
-
-
-def open_edges(mesh) -> int:
-    import trimesh
-
-    return len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
-
-
 def repair_mesh(mesh, path):
     """Close small holes (trimesh.repair.fill_holes) and orient the faces; (repaired mesh, what changed)."""
     import trimesh
 
     m = mesh.copy()
-    before, n_faces = open_edges(m), len(m.faces)
+    before, n_faces = open_edge_count(m), len(m.faces)
     trimesh.repair.fill_holes(m)
     trimesh.repair.fix_normals(m)
     if not m.is_watertight:
         raise InputError(path, f"mesh is not watertight ({before} open edges) and --repair could not close it "
-                               f"({open_edges(m)} open edges left): close the holes (e.g. Blender 3D-Print "
+                               f"({open_edge_count(m)} open edges left): close the holes (e.g. Blender 3D-Print "
                                "toolbox, MeshLab) and retry")
     return m, {"open_edges": before, "faces_added": len(m.faces) - n_faces}
 
@@ -146,7 +131,6 @@ def repair_mesh(mesh, path):
 def load_model(root, obj_id: int, insts: list, opts: Options, iors: dict) -> Model:
     """One object's model, checked: found, readable, closed (or repaired with --repair)."""
     from . import io
-    from .models import check_watertight
     from .scene import model_geom
 
     path = find_model(root, opts.models_dir, obj_id)

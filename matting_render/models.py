@@ -202,8 +202,7 @@ def load_cad(path, units: str = "mm"):
     path = Path(path)
     raw = read_mesh(path)
     normals = file_vertex_normals(path, raw)
-    closed = raw.copy()
-    closed.merge_vertices(merge_tex=True, merge_norm=True)   # a file split for its normals or UVs is closed too
+    closed = closed_surface(raw)   # a file split for its normals or UVs is closed too
     check_watertight(closed, path)
     m = trimesh.Trimesh(np.asarray(raw.vertices) * UNITS_TO_MM[units], raw.faces, process=False)
     if closed.volume < 0:
@@ -225,12 +224,27 @@ def shaded(mesh, normals, crease_deg: float, source: str | None = None):
     return trimesh.Trimesh(s.vertices, s.faces, vertex_normals=s.normals, process=False)
 
 
+def closed_surface(mesh):
+    """The mesh with vertices merged by position only: vertices split for shading (creases, normals) or UVs do
+    not open a surface that is closed."""
+    import trimesh
+
+    m = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
+    m.merge_vertices(merge_tex=True, merge_norm=True)
+    return m
+
+
+def open_edge_count(mesh) -> int:
+    """Edges with one face only (a closed surface has none)."""
+    import trimesh
+
+    return len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
+
+
 def check_watertight(mesh, path) -> None:
     if not mesh.is_watertight:
-        import trimesh
-        open_edges = len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
-        raise InputError(path, f"mesh is not watertight ({open_edges} open edges): refraction needs a closed "
-                               "surface; close the holes (e.g. Blender 3D-Print toolbox, MeshLab) and retry")
+        raise InputError(path, f"mesh is not watertight ({open_edge_count(mesh)} open edges): refraction needs a "
+                               "closed surface; close the holes (e.g. Blender 3D-Print toolbox, MeshLab) and retry")
 
 
 def centre(mesh):

@@ -346,13 +346,18 @@ def test_stock_blender_render_passes_with_defaults(blender_datasets, tmp_path):
     assert o["rho_mae_inliers"] <= 1.25 * o["rho_mae_expected"] and abs(o["rho_bias"]) <= 0.005
 
 
+def _copy_with_file(dataset, tmp_path, kind: str):
+    """A copy of `dataset` to damage, and the path of its first test instance's `kind` file."""
+    ds = tmp_path / "ds"
+    shutil.copytree(dataset, ds)
+    return ds, ds / "test" / "000000" / kind / "000000_000000.exr"
+
+
 @pytest.mark.blender
 @pytest.mark.mitsuba
 def test_dimmed_rho_fails(blender_datasets, tmp_path):
     """rho x 0.95: biased, so the bias check fails (the flow still passes)."""
-    ds = tmp_path / "ds"
-    shutil.copytree(blender_datasets[0], ds)
-    p = ds / "test" / "000000" / "rho" / "000000_000000.exr"
+    ds, p = _copy_with_file(blender_datasets[0], tmp_path, "rho")
     io.write_gray_exr(p, 0.95 * io.read_gray_exr(p))
     code, rep = _crosscheck(ds, tmp_path)
     assert code == 1 and "rho_bias" in _failed(rep), rep["overall"]
@@ -363,9 +368,7 @@ def test_dimmed_rho_fails(blender_datasets, tmp_path):
 @pytest.mark.blender
 @pytest.mark.mitsuba
 def test_flow_off_by_one_pixel_fails(blender_datasets, tmp_path):
-    ds = tmp_path / "ds"
-    shutil.copytree(blender_datasets[0], ds)
-    p = ds / "test" / "000000" / "flow" / "000000_000000.exr"
+    ds, p = _copy_with_file(blender_datasets[0], tmp_path, "flow")
     flow, valid = io.read_flow_exr(p)
     io.write_flow_exr(p, np.where(valid[..., None], flow + np.array([1.0, 0.0], np.float32), flow), valid)
     code, rep = _crosscheck(ds, tmp_path, "--rho-spp", 0)
