@@ -26,6 +26,7 @@ from .decode import Matte
 from .errors import InputError
 from .mitsuba_render import render_rho, trace_refraction
 from .mitsuba_setup import libllvm_in_use, select_variant
+from .normals import CREASE_DEG
 
 # rho is judged by its bias and by an MAE against the sample noise of both renders (docs/CROSSCHECK.md, "rho");
 # max_rho_mae is an optional absolute cap on the MAE of all pixels (None: off).
@@ -48,7 +49,7 @@ class InstanceScene:
     ior: float
     margin_px: float | None          # the Gray code's margin (code.margin); None: no limit on the screen
     rho_samples: int | None = None   # Cycles samples of the dataset's rho (renderer.rho_samples); None: unrecorded
-    crease_deg: float = 30.0         # shading normals of its renders (renderer.crease_deg; 30 before it was recorded)
+    crease_deg: float = CREASE_DEG   # shading normals of its renders (renderer.crease_deg; default: unrecorded)
 
 
 def instance_scene(dataset, inst: bop.Instance) -> InstanceScene:
@@ -68,7 +69,7 @@ def instance_scene(dataset, inst: bop.Instance) -> InstanceScene:
                          float(bop.require(inst.rfa, "screen_depth_mm", path, where)),
                          float(bop.require(inst.rfa, "ior", path, where)),
                          float(code["margin"]) if "margin" in code else None, n,
-                         float((inst.rfa.get("renderer") or {}).get("crease_deg", 30.0)))
+                         float((inst.rfa.get("renderer") or {}).get("crease_deg", CREASE_DEG)))
 
 
 def read_instance_scenes(dataset, split: str | None = None, views: int | None = None) -> list[InstanceScene]:
