@@ -4,7 +4,7 @@ STAMP   := .venv/.setup-stamp
 DATASET ?= demo
 OUT     ?= data/$(DATASET)
 VIEWS   ?=
-WORKERS ?= 1
+WORKERS ?= 2
 MODELS_DIR ?=
 OBJ     ?=
 BOP     ?=
@@ -58,11 +58,16 @@ train: setup
 eval: setup
 	$(PY) -m reflow6d.cli evaluate --data $(OUT) --split test --checkpoint $(RUN)/last.pt --out $(RUN)/eval
 
+# every speed benchmark (about 30 minutes on 2 cores), then issue 13's targets in one table (bench/summary.py);
+# bench/accuracy.py needs a trained checkpoint and runs on its own (docs/ACCURACY.md)
 bench: setup
 	$(PY) bench/render_matte.py
 	$(PY) bench/render_dataset.py
+	$(PY) bench/decode_speed.py
+	$(PY) bench/decode_noise.py
+	$(PY) bench/infer_speed.py
 	$(PY) bench/train_speed.py
-	$(PY) bench/accuracy.py
+	$(PY) bench/summary.py
 
 clean:
 	rm -rf demo_out demo_report .pytest_cache

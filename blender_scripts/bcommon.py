@@ -159,6 +159,17 @@ def pose_matrix(R, t_mm):
 
 def mesh_object(scene, name: str, vertices_mm, faces, normals=None, collection=None):
     """Build a Blender mesh object from arrays (mm), smooth-shaded with the given vertex normals."""
+    return link_object(scene, name, mesh_data(name, vertices_mm, faces, normals), collection)
+
+
+def link_object(scene, name: str, data, collection=None):
+    obj = bpy.data.objects.new(name, data)
+    (collection or scene.collection).objects.link(obj)
+    return obj
+
+
+def mesh_data(name: str, vertices_mm, faces, normals=None):
+    """A Blender mesh from arrays (mm), smooth-shaded with the given vertex normals."""
     v = np.asarray(vertices_mm, np.float64) * MM
     f = np.asarray(faces, np.int64)
     me = bpy.data.meshes.new(name)
@@ -174,9 +185,7 @@ def mesh_object(scene, name: str, vertices_mm, faces, normals=None, collection=N
     me.shade_smooth()
     if normals is not None:
         me.normals_split_custom_set_from_vertices([tuple(n) for n in np.asarray(normals, np.float64)])
-    obj = bpy.data.objects.new(name, me)
-    (collection or scene.collection).objects.link(obj)
-    return obj
+    return me
 
 
 def import_mesh(scene, path, name: str = "object", collection=None, crease_deg: float = CREASE_DEG):
@@ -196,24 +205,40 @@ def object_attribute(nt, name: str):
 
 
 def set_switch(obj, name: str, value: float):
+    if obj.get(name) == float(value):   # an update re-syncs the object
+        return
     obj[name] = float(value)
     obj.update_tag()
 
 
+def set_hidden(obj, hidden: bool) -> None:
+    if obj.hide_render != hidden:
+        obj.hide_render = hidden
+
+
 def calibration_glass(name: str, ior: float, roughness: float = 0.0, glass_bsdf: bool = False):
     """One material for every calibration frame, switched by an object property (see `set_switch`):
-    mr_glass = 0: refraction only, weight 1 (one exact path per pixel centre, for the codes);
+    mr_glass = 0: refraction only, weight 1 (one exact path per pixel centre, for the codes), or with mr_fresnel = 1
+    weight 1 - Fresnel per interface (the principal path's share of rho);
     mr_glass = 1: Glass BSDF (Fresnel-weighted random choice of reflection or refraction per sample, for rho).
     glass_bsdf=True uses a Glass BSDF for the codes too (the published recipe).
 
-    (A deterministic rho from refraction weighted by a Fresnel node was tried and dropped: the Fresnel node uses
-    the raw shading normal, the Glass BSDF a corrected one, and they disagree by up to 0.3 at grazing incidence.)"""
+    The Fresnel node reads the raw shading normal; the Glass BSDF tilts it where the mirror direction would dip
+    under the true surface. Measured: no difference on the analytic sphere nor on an 80-face smooth icosphere
+    (docs/RENDERING.md, "rho")."""
     mat = bpy.data.materials.new(name)
     enable_nodes(mat)
     nt = mat.node_tree
     nt.nodes.clear()
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     refr = _dielectric(nt, "ShaderNodeBsdfGlass" if glass_bsdf else "ShaderNodeBsdfRefraction", ior, roughness)
+    if not glass_bsdf:
+        # mr_fresnel = 1: the refraction weighted by 1 - Fresnel (this interface's transmittance), so that the
+        # exact path's throughput is the principal path's share of rho
+        fresnel = nt.nodes.new("ShaderNodeFresnel")
+        fresnel.inputs["IOR"].default_value = ior
+        on = math_node(nt, "MULTIPLY", fresnel.outputs["Fac"], object_attribute(nt, "mr_fresnel"))
+        nt.links.new(math_node(nt, "SUBTRACT", 1.0, on), refr.inputs["Color"])
     glass = _dielectric(nt, "ShaderNodeBsdfGlass", ior, roughness)
     mix = nt.nodes.new("ShaderNodeMixShader")
     nt.links.new(object_attribute(nt, "mr_glass"), mix.inputs["Fac"])
@@ -221,6 +246,18 @@ def calibration_glass(name: str, ior: float, roughness: float = 0.0, glass_bsdf:
     nt.links.new(glass.outputs["BSDF"], mix.inputs[2])
     nt.links.new(mix.outputs["Shader"], out.inputs["Surface"])
     return mat
+
+
+def math_node(nt, operation: str, a, b):
+    """A Math node's output for inputs a and b (sockets or numbers)."""
+    node = nt.nodes.new("ShaderNodeMath")
+    node.operation = operation
+    for socket, value in zip(node.inputs, (a, b)):
+        if isinstance(value, (int, float)):
+            socket.default_value = float(value)
+        else:
+            nt.links.new(value, socket)
+    return node.outputs["Value"]
 
 
 def glass_material(name: str, ior: float, roughness: float = 0.0):
@@ -250,29 +287,32 @@ def set_material(obj, mat):
 
 
 def image_from_array(name: str, rgb: np.ndarray, float_buffer: bool = False):
-    """HxWx3 array (top row first, values 0..1) -> Blender image (bottom-up buffer), Non-Color."""
+    """HxWx3 array (top row first, values 0..1) -> Blender image (bottom-up buffer), Non-Color. Cycles reads the
+    generated image's buffer itself; packing it (a PNG encode) cost 0.1 s per 1280x720 background."""
     h, w = rgb.shape[:2]
     img = bpy.data.images.new(name, width=w, height=h, alpha=False, float_buffer=float_buffer)
     img.colorspace_settings.name = "Non-Color"
     rgba = np.ones((h, w, 4), np.float32)
     rgba[..., :3] = rgb[::-1]
     img.pixels.foreach_set(rgba.ravel())
-    img.pack()
     return img
 
 
 class Screen:
-    """An emission plane at camera depth Z, textured as the code space; colour = xtex + ytex."""
+    """An emission plane at camera depth Z, textured as the code space; colour = xtex + ytex.
 
-    def __init__(self, scene):
-        me = bpy.data.meshes.new("screen")
+    layer=True: one layer of a `ScreenStack`: the plane also lets light through (Transparent BSDF) unless its
+    object property mr_opaque is 1, and its emission goes to the light group named like the object."""
+
+    def __init__(self, scene, name: str = "screen", layer: bool = False):
+        me = bpy.data.meshes.new(name)
         me.from_pydata([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], [], [(0, 1, 2, 3)])
         uv = me.uv_layers.new(name="UVMap")
         for loop, (a, b) in zip(me.loops, [(0, 0), (1, 0), (1, 1), (0, 1)], strict=True):
             uv.data[loop.index].uv = (a, b)
-        self.obj = bpy.data.objects.new("screen", me)
+        self.obj = bpy.data.objects.new(name, me)
         scene.collection.objects.link(self.obj)
-        mat = bpy.data.materials.new("screen")
+        mat = bpy.data.materials.new(name)
         enable_nodes(mat)
         nt = mat.node_tree
         nt.nodes.clear()
@@ -299,12 +339,47 @@ class Screen:
         self.mix_out = em.inputs["Color"]
         self.nt, self.add = nt, add
         nt.links.new(add.outputs["Vector"], em.inputs["Color"])
-        nt.links.new(em.outputs["Emission"], out.inputs["Surface"])
+        surface = em.outputs["Emission"]
+        if layer:
+            # mr_remainder = 1: emit only into paths with a reflection somewhere (glossy depth > 0), the part of
+            # rho that the principal (all-refraction) path leaves
+            # in the red channel only; green and blue keep every path
+            reflected = math_node(nt, "GREATER_THAN", nt.nodes.new("ShaderNodeLightPath").outputs["Glossy Depth"],
+                                  0.5)
+            dark = math_node(nt, "MULTIPLY", object_attribute(nt, "mr_remainder"),
+                             math_node(nt, "SUBTRACT", 1.0, reflected))
+            tint = nt.nodes.new("ShaderNodeCombineXYZ")
+            nt.links.new(math_node(nt, "SUBTRACT", 1.0, dark), tint.inputs["X"])
+            tint.inputs["Y"].default_value = tint.inputs["Z"].default_value = 1.0
+            tinted = nt.nodes.new("ShaderNodeVectorMath")
+            tinted.operation = "MULTIPLY"
+            nt.links.new(add.outputs["Vector"], tinted.inputs[0])
+            nt.links.new(tint.outputs["Vector"], tinted.inputs[1])
+            nt.links.new(tinted.outputs["Vector"], em.inputs["Color"])
+            self.mix_out = tinted.inputs[0]
+            see_through = nt.nodes.new("ShaderNodeAddShader")
+            nt.links.new(surface, see_through.inputs[0])
+            nt.links.new(nt.nodes.new("ShaderNodeBsdfTransparent").outputs["BSDF"], see_through.inputs[1])
+            opaque = nt.nodes.new("ShaderNodeMixShader")
+            nt.links.new(object_attribute(nt, "mr_opaque"), opaque.inputs["Fac"])
+            nt.links.new(see_through.outputs["Shader"], opaque.inputs[1])
+            nt.links.new(surface, opaque.inputs[2])
+            surface = opaque.outputs["Shader"]
+            scene.view_layers[0].lightgroups.add(name=name)
+            self.obj.lightgroup = name
+            set_switch(self.obj, "mr_opaque", 0.0)
+            set_switch(self.obj, "mr_remainder", 0.0)
+        nt.links.new(surface, out.inputs["Surface"])
         self.obj.data.materials.append(mat)
         self.images: dict = {}
 
     def place(self, K, cs: CodeSpace, depth_mm: float):
         """Put the plane at camera depth `depth_mm`, spanning the code space's extent in image pixels."""
+        key = (np.asarray(K, np.float64).tobytes(), cs, float(depth_mm))
+        if getattr(self, "_placed", None) == key:   # moving a mesh re-syncs it
+            self.cs = cs
+            return
+        self._placed = key
         K = np.asarray(K, np.float64).reshape(3, 3)
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         z = depth_mm * MM
@@ -365,7 +440,54 @@ class Screen:
         self._link(self.photo.outputs["Color"])
 
     def _link(self, socket):
-        self.nt.links.new(socket, self.mix_out)
+        if not any(link.from_socket == socket for link in self.mix_out.links):  # a relink recompiles the shader
+            self.nt.links.new(socket, self.mix_out)
+
+
+class ScreenStack:
+    """Every frame of a view in one render: see-through screen layers, one per frame, each in its own light group
+    (render pass `Combined_<layer name>`). Layer i sits i * STEP_MM behind the screen depth and spans the same
+    frustum, so a ray from the camera centre reads the same texel on every layer; a ray bent by theta reads points
+    i * STEP_MM * tan(theta) apart (under 0.03 mm for 16 layers): only a ray landing that close to a texel edge
+    may read the neighbouring texel on some layers, and then decodes to either texel, equally far (half a texel)
+    from where it landed. Layer 0, the white screen, sits at the screen depth itself; made opaque it is the
+    screen of the rho frame."""
+
+    STEP_MM = 0.001   # 16 float32 ulps at 1 m: the layers never merge in Cycles' intersection tests
+
+    def __init__(self, scene):
+        self.scene = scene
+        self.layers: list[Screen] = []
+
+    def names(self, n: int) -> list[str]:
+        """Light-group names of the first n layers: white, black, then code frame 0, 1, ..."""
+        return (["mr_white", "mr_black"] + [f"mr_code_{i:03d}" for i in range(max(0, n - 2))])[:n]
+
+    def show(self, K, cs: CodeSpace, depth_mm: float, frames: list, packed: bool) -> list[str]:
+        """White, black and `frames` on layers 0, 1, 2...; unused layers hidden. Returns the pass names."""
+        names = self.names(len(frames) + 2)
+        while len(self.layers) < len(names):
+            self.layers.append(Screen(self.scene, self.names(len(self.layers) + 1)[-1], layer=True))
+        for i, layer in enumerate(self.layers):
+            set_hidden(layer.obj, i >= len(names))
+        for i in range(len(names)):
+            layer = self.layers[i]
+            layer.place(K, cs, depth_mm + i * self.STEP_MM)
+            if i < 2:
+                layer.show_level(1.0 - i)
+            else:
+                layer.show_frame(frames[i - 2], packed)
+        return [f"Combined_{n}" for n in names]
+
+    def hide(self) -> None:
+        for layer in self.layers:
+            set_hidden(layer.obj, True)
+
+    def front_opaque(self, opaque: bool, remainder: bool = False) -> None:
+        """Layer 0 (white) stops every ray: the white screen of the rho frame, nothing behind it; remainder: it
+        lights only paths with a reflection (see Screen)."""
+        set_switch(self.layers[0].obj, "mr_opaque", float(opaque))
+        set_switch(self.layers[0].obj, "mr_remainder", float(remainder))
 
 
 def set_border(scene, roi, width: int, height: int):

@@ -126,8 +126,12 @@ def add_bodies(scene, img: SceneImage, cache):
     bodies, boxes = [], []
     for k, inst in enumerate(img.objects):
         tm = read_shading_mesh(inst.mesh_path, inst.crease_deg)   # the matte's surface (cached per file)
-        obj = bc.mesh_object(scene, f"inst_{k}", tm.vertices, tm.faces, tm.normals)
-        bc.set_material(obj, bc.glass_material(f"glass_{k}", inst.ior))
+        key = ("glass", inst.mesh_path, inst.crease_deg, inst.ior)
+        if key not in cache:    # the mesh and its glass, kept for the chunk's later images (remove_objects)
+            me = bc.mesh_data(f"glass_{len(cache)}", tm.vertices, tm.faces, tm.normals)
+            me.materials.append(bc.glass_material(f"glass_{len(cache)}", inst.ior))
+            cache[key] = me
+        obj = bc.link_object(scene, f"inst_{k}", cache[key])
         obj.matrix_world = bc.pose_matrix(inst.R, inst.t)
         obj.pass_index = k + 1
         bodies.append(obj)
@@ -180,11 +184,13 @@ def render_rgb(scene, img: SceneImage, roi, out: Path, threads) -> np.ndarray:
     return np.ascontiguousarray(rgb, dtype=np.float32)
 
 
-def remove_objects(objects) -> None:
-    """Delete objects with their mesh (and its materials) or light data; cached meshes stay as arrays."""
+def remove_objects(objects, keep=()) -> None:
+    """Delete objects with their mesh (and its materials) or light data, except the data in `keep`."""
     for o in objects:
         data = o.data
         bpy.data.objects.remove(o, do_unlink=True)
+        if any(data == k for k in keep):
+            continue
         if isinstance(data, bpy.types.Mesh):
             for m in list(data.materials):
                 if m is not None:
@@ -194,22 +200,36 @@ def remove_objects(objects) -> None:
             bpy.data.lights.remove(data)
 
 
-def render_image(scene, img: SceneImage, cache, threads):
+def render_image(scene, img: SceneImage, cache, threads) -> dict:
+    """Renders one image into out_dir/raw.npz; returns the seconds per stage (background, bodies, passes, rgb,
+    write)."""
+    clock = [time.perf_counter()]
+
+    def lap():
+        clock.append(time.perf_counter())
+        return clock[-1] - clock[-2]
+
     out = Path(img.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cam = bc.setup_camera(scene, img.K, img.width, img.height)
     lights = show_background(scene, img, cache)
+    stage_s = {"background": lap()}
     bodies, boxes = add_bodies(scene, img, cache)
     # Only the box around the bodies is rendered; elsewhere the camera sees the emissive screen alone, i.e. the
     # background image itself (index 0, no position).
     roi = union_roi(boxes, img.width, img.height)
+    stage_s["bodies"] = lap()
     arrays = render_data(scene, img, bodies, boxes, roi, out, threads)
+    stage_s["passes"] = lap()
     arrays["rgb"] = render_rgb(scene, img, roi, out, threads)
+    stage_s["rgb"] = lap()
     np.savez(out / "raw.npz", **arrays)
     for name in ["data.exr", "rgb.exr"] + [f"amodal_{k}.exr" for k in range(len(img.objects))]:
         (out / name).unlink(missing_ok=True)
-    remove_objects(bodies + lights)
+    remove_objects(bodies + lights, keep=[v for k, v in cache.items() if k[0] == "glass"])
     bpy.data.objects.remove(cam, do_unlink=True)
+    stage_s["write"] = lap()
+    return stage_s
 
 
 def main(job):
@@ -220,8 +240,8 @@ def main(job):
     results = []
     for img in images:
         t0 = time.perf_counter()
-        render_image(scene, img, cache, threads)
-        results.append({"out_dir": img.out_dir, "seconds": time.perf_counter() - t0})
+        stage_s = render_image(scene, img, cache, threads)
+        results.append({"out_dir": img.out_dir, "seconds": time.perf_counter() - t0, "stage_s": stage_s})
     return {"images": results, "blender": bpy.app.version_string}
 
 

@@ -24,7 +24,7 @@ render:
   backgrounds_dir: null
   rgb_samples: 32
   denoise: true
-  rho_samples: 32
+  rho_samples: 16
   code_subpixel: 4
   code_margin: 64
   light_count: [1, 3]

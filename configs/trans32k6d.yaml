@@ -20,6 +20,6 @@ render:
   backgrounds: procedural
   rgb_samples: 32
   denoise: true
-  rho_samples: 32
+  rho_samples: 16
   code_subpixel: 4
   code_margin: 64

@@ -31,6 +31,7 @@ from . import bop
 from .config import RenderConfig, SceneConfig
 from .errors import InputError
 from .models import check_watertight, closed_surface, open_edge_count
+from .render import DEFAULT_WORKERS
 
 RECORDS = ".annotate"                      # per-image records, inside each scene folder
 OUTPUTS = ("flow", "rho", "xyz", "mask_matte")
@@ -311,7 +312,7 @@ class Annotator:
         return image, views
 
     def render_chunk(self, units: list[Unit]) -> list[dict]:
-        from .render import render_calibration, run_blender_script
+        from .render import render_chunk
 
         t0 = time.perf_counter()
         images, views = [], []
@@ -323,9 +324,7 @@ class Annotator:
             images.append(image)
             views += unit_views
         jobs = units[0].work(self.root) / "jobs"   # removed with the first unit's work folder
-        res = run_blender_script("render_scene.py", {"images": [dataclasses.asdict(i) for i in images]},
-                                 threads=self.threads, work_dir=jobs)
-        render_calibration(views, threads=self.threads, work_dir=jobs)
+        res = render_chunk(images, views, threads=self.threads, work_dir=jobs)
         per = (time.perf_counter() - t0) / sum(len(u.instances) for u in units)
         return [self.write_unit(u, res.get("blender", ""), per) for u in units]
 
@@ -509,7 +508,8 @@ def prepare(root: Path, split: str, opts: Options, obj_ids, min_visib, shard, re
     return units, todo, run, models
 
 
-def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, min_visib=None, workers: int = 1,
+def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, min_visib=None,
+                     workers: int = DEFAULT_WORKERS,
                      shard: tuple[int, int] = (0, 1), resume: bool = False, chunk: int | None = None,
                      report=None, progress: bool = True) -> dict:
     """Annotate (the shard's part of) one split; returns counts, timing and the report rows of its units."""
@@ -559,8 +559,9 @@ def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, 
               help="Pixels the Gray-code screen reaches beyond each image border.")
 @click.option("--crease-deg", type=click.FloatRange(0.0, 180.0), default=Options.crease_deg, show_default=True,
               help="Shading normals: edges bent more than this are sharp (180: keep every file normal).")
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Blender processes run at once (the CPU threads are shared between them).")
+@click.option("--workers", type=click.IntRange(min=1), default=DEFAULT_WORKERS, show_default=True,
+              help="Blender processes run at once, each with every CPU thread: one renders while another's "
+                   "views are written.")
 @click.option("--shard", default="0/1", show_default=True, help="K/N: annotate every N-th image starting at K.")
 @click.option("--resume", is_flag=True, help="Keep finished instances; annotate only the missing ones.")
 @click.option("--chunk", type=click.IntRange(min=1), default=None, help="Images per Blender process.")

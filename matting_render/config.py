@@ -69,7 +69,10 @@ class RenderConfig:
     backgrounds_dir: str | None = None        # photos (jpg/png) when backgrounds == dir
     rgb_samples: int = 64
     denoise: bool = True
-    rho_samples: int = 32
+    rho_samples: int = 16                     # with the split estimator: the sampled reflections only
+    rho_noise_threshold: float = 0.003        # Cycles adaptive sampling of rho (0: rho_samples in every pixel)
+    stack_frames: bool = True                 # code/white/black frames in one render (False: one render each)
+    rho_estimator: str = "split"              # split: exact principal path + sampled reflections; glass: sampled
     code_subpixel: int = 4
     code_margin: int = 64
     light_count: tuple[int, int] = (1, 3)
@@ -204,6 +207,9 @@ def _parse_render(P: Path, data) -> RenderConfig:
         "rgb_samples": lambda w, v: number(P, w, v, int, 1),
         "denoise": lambda w, v: boolean(P, w, v),
         "rho_samples": lambda w, v: number(P, w, v, int, 1),
+        "rho_noise_threshold": lambda w, v: number(P, w, v, float, 0.0, 1.0),
+        "stack_frames": lambda w, v: boolean(P, w, v),
+        "rho_estimator": lambda w, v: choice(P, w, v, ("split", "glass")),
         "code_subpixel": lambda w, v: number(P, w, v, int, 1, 16),
         "code_margin": lambda w, v: number(P, w, v, int, 0),
         "light_count": lambda w, v: number_range(P, w, v, int, 0),

@@ -17,6 +17,7 @@ import json
 import math
 import os
 import shutil
+import threading
 import time
 from pathlib import Path
 
@@ -26,6 +27,7 @@ import numpy as np
 from . import bop
 from .config import DatasetConfig, load_config
 from .errors import InputError
+from .render import DEFAULT_WORKERS
 
 SCENE_ID = 0           # every rendered split is one scene folder
 
@@ -109,6 +111,8 @@ class Renderer:
         from .backgrounds import BackgroundSource
 
         self.cfg, self.out, self.threads = cfg, Path(out), threads
+        self.stage_s: dict[str, float] = {}     # seconds per stage, summed over chunks (see `add_stage_s`)
+        self._stage_lock = threading.Lock()
         self.models = {m.obj_id: m for m in models}
         self.geoms = {m.obj_id: sc.model_geom(m.mesh) for m in models}
         self.backgrounds = BackgroundSource(cfg.render.backgrounds_dir if cfg.render.backgrounds == "dir" else None)
@@ -137,13 +141,15 @@ class Renderer:
                            height=cam.height, out_dir=str(work / f"matte_{k}"), screen_depth=s.screen_depth,
                            ior=self.models[i.obj_id].ior, subpixel=cfg.render.code_subpixel,
                            margin=cfg.render.code_margin, rho_samples=cfg.render.rho_samples,
-                           crease_deg=cfg.render.crease_deg)
+                           crease_deg=cfg.render.crease_deg, stacked=cfg.render.stack_frames,
+                           rho_noise_threshold=cfg.render.rho_noise_threshold,
+                           rho_estimator=cfg.render.rho_estimator)
                  for k, i in enumerate(s.instances)]
         return image, views
 
     def render_chunk(self, tasks: list[Task]) -> list[dict]:
         from . import scene as sc
-        from .render import render_calibration, run_blender_script
+        from .render import render_chunk
 
         work = {t: work_dir(self.out, t) for t in tasks}
         scenes, images, views = {}, [], []
@@ -156,16 +162,29 @@ class Renderer:
             views += image_views
         # Job files inside the first image's work folder: removed with it, also after a killed run.
         jobs = work[tasks[0]] / "jobs"
-        res = run_blender_script("render_scene.py", {"images": [dataclasses.asdict(i) for i in images]},
-                                 threads=self.threads, work_dir=jobs)
-        render_calibration(views, threads=self.threads, work_dir=jobs)
+        t0 = time.perf_counter()
+        res = render_chunk(images, views, threads=self.threads, work_dir=jobs)
+        per_image = [r.get("stage_s", {}) for r in res.get("images", [])]
+        per_view = [r.get("stage_s", {}) for r in res.get("views", [])]
+        # What the Blender process spent outside the images and views: start, imports, job and result files.
+        self.add_stage_s({"blender start": time.perf_counter() - t0 - sum(
+            r.get("seconds", 0.0) for r in res.get("images", []) + res.get("views", []))})
+        self.add_stage_s(*({f"image {k}": v for k, v in d.items()} for d in per_image))
+        self.add_stage_s(*({f"matte {k}": v for k, v in d.items()} for d in per_view))
         blender = res.get("blender", "")
         return [self.write_image(t, scenes[t], work[t], blender) for t in tasks]
+
+    def add_stage_s(self, *timings: dict) -> None:
+        with self._stage_lock:
+            for d in timings:
+                for k, v in d.items():
+                    self.stage_s[k] = self.stage_s.get(k, 0.0) + float(v)
 
     def write_image(self, task: Task, s, work: Path, blender: str) -> dict:
         """RGB, depth and every instance's files of one rendered image; its record (written last) marks it done."""
         from .io import write_json, write_png
 
+        t0 = time.perf_counter()
         d = scene_dir(self.out, task.split)
         raw = dict(np.load(work / "raw.npz"))
         idx, pos = raw["index"], raw["position"]
@@ -185,6 +204,7 @@ class Renderer:
                   "scene_camera": {"cam_K": [float(x) for x in np.ravel(cam.K)], "depth_scale": bop.DEPTH_SCALE}}
         write_json(part_path(self.out, task), record, indent=None)  # last: marks the image done
         shutil.rmtree(work, ignore_errors=True)
+        self.add_stage_s({"BOP files": time.perf_counter() - t0})   # includes the decode, subtracted in stage_table
         return record
 
     def write_instance(self, d: Path, im_id: int, k: int, inst, raw: dict, frames: Path, screen_depth: float,
@@ -199,7 +219,9 @@ class Renderer:
         write_png(bop.map_path(d, "mask", im_id, k), mask.astype(np.uint8) * 255)
         write_png(bop.map_path(d, "mask_visib", im_id, k), visib.astype(np.uint8) * 255)
         write_rgb_exr(bop.map_path(d, "xyz", im_id, k), to_model_xyz(pos, inst.R, inst.t, mask))
+        t0 = time.perf_counter()
         matte, man = write_matte(bop.map_path(d, "flow", im_id, k), bop.map_path(d, "rho", im_id, k), frames)
+        self.add_stage_s({"decode and matte files": time.perf_counter() - t0})
         m = self.models[inst.obj_id]
         gt = {"cam_R_m2c": [float(x) for x in np.ravel(inst.R)], "cam_t_m2c": [float(x) for x in inst.t],
               "obj_id": int(inst.obj_id)}
@@ -233,10 +255,13 @@ def write_matte(flow_path, rho_path, frames: Path):
 def rfa_entry(obj_id: int, screen_depth: float, ior: float, man: dict, matte, rho_samples: int, blender: str,
               **renderer) -> dict:
     """An instance's scene_rfa.json entry (docs/FORMATS.md); `renderer`: further renderer settings to record."""
-    code_samples = int(man.get("renderer", {}).get("code_samples", 1))
+    made = man.get("renderer", {})
+    code_samples = int(made.get("code_samples", 1))
+    how = {k: made[k] for k in ("rho_estimator", "rho_noise_threshold", "frames_stacked") if k in made}
     return {"obj_id": int(obj_id), "screen_depth_mm": float(screen_depth), "ior": float(ior), "code": man["code"],
             "renderer": {"engine": "CYCLES", "blender": blender, "code_samples": code_samples,
-                         "rho_samples": int(rho_samples), "bsdf_code": "refraction", "bsdf_rho": "glass", **renderer},
+                         "rho_samples": int(rho_samples), "bsdf_code": "refraction", "bsdf_rho": "glass", **how,
+                         **renderer},
             "valid_px": int((matte.valid & matte.mask).sum())}
 
 
@@ -380,7 +405,7 @@ def _undo_failed_run(out: Path, tasks: list[Task], was: str) -> None:
             out.rmdir()
 
 
-def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, int] = (0, 1),
+def render_dataset(cfg: DatasetConfig, out, workers: int = DEFAULT_WORKERS, shard: tuple[int, int] = (0, 1),
                    resume: bool = False, chunk: int | None = None, threads: int | None = None,
                    progress: bool = True) -> dict:
     """Render (the shard's part of) the dataset into `out`. Returns counts and timing."""
@@ -396,7 +421,7 @@ def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, 
         else:
             for t in tasks:
                 part_path(out, t).unlink(missing_ok=True)
-        seconds = _render_tasks(cfg, out, models, tasks, workers, chunk, threads, progress)
+        seconds, stage_s = _render_tasks(cfg, out, models, tasks, workers, chunk, threads, progress)
         counts = write_scene_jsons(out, cfg)
     except BaseException as e:
         _undo_failed_run(out, tasks, was)
@@ -406,20 +431,30 @@ def render_dataset(cfg: DatasetConfig, out, workers: int = 1, shard: tuple[int, 
     work = out / ".work"
     if work.is_dir() and not any(work.iterdir()):
         work.rmdir()
-    return {"rendered": len(tasks), "seconds": seconds, "images": counts}
+    return {"rendered": len(tasks), "seconds": seconds, "images": counts, "stage_s": stage_s}
 
 
 def _render_tasks(cfg, out: Path, models, tasks: list[Task], workers: int, chunk: int | None,
                   threads: int | None, progress: bool) -> float:
     """Render `tasks` in chunks on `workers` threads (one Blender process each); returns the seconds taken."""
     renderer = Renderer(cfg, out, models, threads=worker_threads(workers, threads))
-    return run_chunks(renderer.render_chunk, chunked(tasks, workers, chunk), workers, f"render {cfg.name}", "img",
-                      progress)
+    seconds = run_chunks(renderer.render_chunk, chunked(tasks, workers, chunk), workers, f"render {cfg.name}",
+                         "img", progress)
+    return seconds, stage_breakdown(renderer.stage_s)
+
+
+def stage_breakdown(stage_s: dict) -> dict[str, float]:
+    """The renderer's summed stage seconds with the BOP writing net of the decode (which it contains)."""
+    out = dict(stage_s)
+    if "BOP files" in out:
+        out["BOP files"] -= out.get("decode and matte files", 0.0)
+    return out
 
 
 def worker_threads(workers: int, threads: int | None = None) -> int:
-    """CPU threads per Blender process: the machine's shared between the workers unless given."""
-    return threads if threads is not None else max(1, (os.cpu_count() or 1) // max(1, workers))
+    """CPU threads per Blender process: every core unless given. With several workers the processes overlap on
+    purpose: each one's Python stretches (scene set-up, EXR and PNG writing, decode) leave cores to the others."""
+    return threads if threads is not None else max(1, os.cpu_count() or 1)
 
 
 def chunked(units: list, workers: int, chunk: int | None = None) -> list[list]:
@@ -467,8 +502,9 @@ def parse_shard(value: str) -> tuple[int, int]:
               help="Dataset config (configs/tod.yaml, configs/trans32k6d.yaml, configs/demo.yaml).")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset folder (BOP layout).")
 @click.option("--views", type=click.IntRange(min=0), default=None, help="Images per split (overrides the config).")
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Blender processes run at once (the CPU threads are shared between them).")
+@click.option("--workers", type=click.IntRange(min=1), default=DEFAULT_WORKERS, show_default=True,
+              help="Blender processes run at once, each with every CPU thread: one renders while another's "
+                   "views are written.")
 @click.option("--shard", default="0/1", show_default=True,
               help="K/N: render every N-th image starting at K (0 <= K < N), for N jobs writing one dataset.")
 @click.option("--resume", is_flag=True, help="Keep finished images; render only the missing ones.")

@@ -42,19 +42,33 @@ def face_geometry(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return n, np.arccos(np.clip(cos, -1.0, 1.0))
 
 
+def weld_by_position(V: np.ndarray) -> np.ndarray:
+    """Index of each vertex's position among the distinct positions in sorted order: np.unique(V, axis=0,
+    return_inverse=True)[1], by a lexicographic sort (np.unique on rows sorts structured records, 10x slower)."""
+    V = np.asarray(V)
+    if len(V) == 0:
+        return np.zeros(0, np.int64)
+    order = np.lexsort(V.T[::-1])
+    s = V[order]
+    new = np.r_[True, np.any(s[1:] != s[:-1], axis=1)]
+    weld = np.empty(len(V), np.int64)
+    weld[order] = np.cumsum(new) - 1
+    return weld
+
+
 def _smooth_joins(V, F, fn, crease_deg: float, same_vertex: bool) -> np.ndarray:
     """Pairs of corners (flat indices into F) that share a vertex across an edge of at most `crease_deg`.
 
     Edges are matched by vertex position; an edge of more or fewer than two faces is sharp. same_vertex: join
     only corners of the same input vertex (a file's own splits stay split)."""
-    _, weld = np.unique(V, axis=0, return_inverse=True)
-    w = weld.reshape(-1)[F]
+    w = weld_by_position(V)[F]
     m = len(F)
     start = np.arange(3 * m)                                     # half-edge c runs from corner c ...
     end = (start // 3) * 3 + (start + 1) % 3                     # ... to the next corner of its face
-    key = np.sort(np.c_[w.ravel()[start], w.ravel()[end]], axis=1)
-    _, edge, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    edge = edge.reshape(-1)
+    lo, hi = np.minimum(w.ravel()[start], w.ravel()[end]), np.maximum(w.ravel()[start], w.ravel()[end])
+    # one int64 per edge, ordered as the (lo, hi) rows: np.unique(axis=0) of the rows is 10x slower
+    _, edge, count = np.unique(lo.astype(np.int64) * (int(w.max()) + 1) + hi, return_inverse=True,
+                               return_counts=True)
     order = np.argsort(edge, kind="stable")
     h1, h2 = order[:-1], order[1:]
     pair = (edge[h1] == edge[h2]) & (count[edge[h1]] == 2)

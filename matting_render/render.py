@@ -28,7 +28,18 @@ from .normals import CREASE_DEG, warn_once
 from .scene import Distractor, Light  # the sampler's records travel to Blender as they are
 
 REPO = Path(__file__).resolve().parent.parent
+# Two Blender processes at once by default (render, annotate): while one chunk's views are decoded and written
+# (Python, one core), the other chunk's Cycles renders use every core. Measured at TOD resolution on 2 cores:
+# 2.77 s a view against 3.20 s with one process (docs/RENDERING.md).
+DEFAULT_WORKERS = 2
 BLENDER_SCRIPTS = REPO / "blender_scripts"
+
+
+# rho: Cycles' adaptive sampling stops a pixel once its noise estimate is below this (after RHO_MIN_SAMPLES);
+# measured on the analytic sphere at 64 samples: the same error against the exact rho, 20 % less time (pixels
+# that see the screen directly stop at once). docs/RENDERING.md.
+RHO_NOISE_THRESHOLD = 0.003
+RHO_MIN_SAMPLES = 16
 
 
 @dataclass
@@ -58,6 +69,9 @@ class MatteView:
     max_bounces: int = 32
     screen_images: list = field(default_factory=list)  # images shown on the screen, one extra frame each
     crease_deg: float = CREASE_DEG  # shading normals split where faces meet at more (matting_render.normals)
+    stacked: bool = True           # code, white and black frames in one render (bcommon.ScreenStack)
+    rho_noise_threshold: float = RHO_NOISE_THRESHOLD  # Cycles adaptive sampling of rho; 0: rho_samples everywhere
+    rho_estimator: str = "split"   # "split": exact principal path + sampled reflections; "glass": Glass BSDF alone
 
 
 @dataclass
@@ -174,11 +188,25 @@ def _last_line(log: str | None) -> str:
     return lines[-1] if lines else "see Blender's output above"
 
 
-def render_calibration(views: list[MatteView], threads: int = 0, quiet: bool = True, work_dir=None) -> list[dict]:
-    """Render the Gray-code frames of every view (one Blender process). Returns per-view timing info."""
+def _check_views(views: list[MatteView]) -> None:
     for v in views:
         if not Path(v.mesh_path).is_file():
             raise InputError(v.mesh_path, "mesh file not found")
+        if v.rho_estimator not in ("split", "glass"):
+            raise InputError(v.out_dir, f"rho_estimator must be 'split' or 'glass', got {v.rho_estimator!r}")
+
+
+def render_calibration(views: list[MatteView], threads: int = 0, quiet: bool = True, work_dir=None) -> list[dict]:
+    """Render the Gray-code frames of every view (one Blender process). Returns per-view timing info."""
+    _check_views(views)
     job = {"views": [dataclasses.asdict(v) for v in views]}
     return run_blender_script("render_calibration.py", job, threads=threads, quiet=quiet,
                               work_dir=work_dir).get("views", [])
+
+
+def render_chunk(images: list[SceneImage], views: list[MatteView], threads: int = 0, work_dir=None) -> dict:
+    """Scene images (render_scene.py) and calibration views (render_calibration.py) in one Blender process:
+    {"images": [per-image info], "views": [per-view info], "blender": version}."""
+    _check_views(views)
+    job = {"images": [dataclasses.asdict(i) for i in images], "views": [dataclasses.asdict(v) for v in views]}
+    return run_blender_script("render_chunk.py", job, threads=threads, work_dir=work_dir)

@@ -53,7 +53,10 @@ def test_bad_values(tmp_path):
     for section, key, value, msg in [("scene", "rotation", "spin", "expected one of"),
                                      ("scene", "distance_mm", [600, 400], "min 600.0 > max 400.0"),
                                      ("render", "rgb_samples", 0, ">= 1"),
-                                     ("render", "denoise", "yes", "true or false")]:
+                                     ("render", "denoise", "yes", "true or false"),
+                                     ("render", "rho_estimator", "exact", "expected one of"),
+                                     ("render", "rho_noise_threshold", -0.1, ">= 0"),
+                                     ("render", "stack_frames", 1, "true or false")]:
         data = _base()
         data[section][key] = value
         with pytest.raises(InputError, match=msg):

@@ -370,3 +370,15 @@ def test_crosscheck_passes(blender_mattes, meshes, name):
                                   rho_samples=(64, 512))
     assert threshold_failures(metrics, DEFAULT_THRESHOLDS) == [], metrics
     assert metrics["epe_p95"] <= 0.2 and metrics["valid_agreement"] >= 0.99
+
+
+def test_weld_by_position_is_numpys_row_unique():
+    """The 1-D sort that replaced np.unique(V, axis=0): the same indices, signed zeros and repeats included."""
+    rng = np.random.default_rng(3)
+    V = np.round(rng.normal(size=(500, 3)), 1)       # many repeated positions
+    V[7] = V[11]
+    V[20], V[21] = [0.0, 1.0, 2.0], [-0.0, 1.0, 2.0]
+    expect = np.unique(V, axis=0, return_inverse=True)[1].reshape(-1)
+    assert np.array_equal(normals.weld_by_position(V), expect)
+    assert normals.weld_by_position(V)[20] == normals.weld_by_position(V)[21]
+    assert normals.weld_by_position(np.zeros((0, 3))).shape == (0,)

@@ -82,7 +82,62 @@ def test_render_writes_manifest_and_only_the_roi(renders):
     # Packed frames: three patterns per render.
     n_patterns = 2 * (man["code"]["bits_x"] + man["code"]["bits_y"])
     assert len(man["frames"]) == -(-n_patterns // 3)
-    assert info["renders"] == len(man["frames"]) + 3   # + white, black, rho
+    # Stacked: every code frame, white and black in one render; then the principal path and the sampled rho.
+    assert info["renders"] == 3
+    assert man["renderer"]["frames_stacked"] and man["renderer"]["rho_noise_threshold"] > 0
+
+
+@pytest.fixture(scope="module")
+def recipes(sphere_ply, tmp_path_factory):
+    """The same view three ways in one process: one render per frame with the Glass BSDF's rho (the recipe
+    before issue 13), stacked frames with it, stacked frames with the split rho; rho at 16 samples each."""
+    root = tmp_path_factory.mktemp("recipes")
+    K = [[100.0, 0, 47.3], [0, 100.0, 35.8], [0, 0, 1]]
+    base = MatteView(mesh_path=str(sphere_ply), R=np.eye(3).tolist(), t=CENTER, K=K, width=W, height=H,
+                     out_dir="", screen_depth=SCREEN, rho_samples=16, rho_noise_threshold=0.0)
+    views = {"frames apart": dataclasses.replace(base, stacked=False, rho_estimator="glass"),
+             "stacked": dataclasses.replace(base, rho_estimator="glass"),
+             "split": base}
+    views = {k: dataclasses.replace(v, out_dir=str(root / k.replace(" ", "_"))) for k, v in views.items()}
+    infos = render_calibration(list(views.values()))
+    return K, {k: (decode_folder(v.out_dir), i) for (k, v), i in zip(views.items(), infos, strict=True)}
+
+
+@pytest.mark.blender
+def test_stacked_frames_decode_as_frames_rendered_apart(recipes):
+    """A stack of see-through layers, one light group each, reads the code as separate renders do: the layers'
+    depth offsets (bcommon.ScreenStack) let only rays that land within 0.03 mm of a texel edge decode to the
+    neighbouring texel, as far from the exact landing point as the other."""
+    K, r = recipes
+    apart, stacked = r["frames apart"][0], r["stacked"][0]
+    assert r["frames apart"][1]["renders"] == len(json.loads(
+        (Path(r["frames apart"][1]["out_dir"]) / "manifest.json").read_text())["frames"]) + 3
+    assert (apart.mask == stacked.mask).all()
+    both = apart.valid & stacked.valid & apart.mask
+    assert both.sum() >= 0.995 * (apart.valid & apart.mask).sum()
+    d = np.linalg.norm(apart.flow - stacked.flow, axis=-1)[both]
+    assert (d == 0).mean() >= 0.98 and d.max() <= 0.36     # one texel (0.25 px) along x, y or both
+    flow, valid, _ = sphere_refraction(K, W, H, CENTER, RADIUS, 1.5, SCREEN)
+    both &= valid
+    e_apart, e_stacked = (np.linalg.norm(m.flow - flow, axis=-1)[both] for m in (apart, stacked))
+    assert abs(np.median(e_stacked) - np.median(e_apart)) <= 0.01
+    assert abs(np.percentile(e_stacked, 95) - np.percentile(e_apart, 95)) <= 0.02
+
+
+@pytest.mark.blender
+def test_split_rho_is_the_exact_rho_with_less_noise(recipes):
+    """rho = the principal path's Fresnel transmittance (exact) + the reflected paths (sampled): against the exact
+    sum over every Fresnel branch of the sphere, unbiased and with a fraction of the Glass BSDF's noise at the
+    same samples."""
+    K, r = recipes
+    cs = CodeSpace(W, H, 4, 64)
+    exact = sphere_rho(K, W, H, CENTER, RADIUS, 1.5, SCREEN, (cs.extent("x"), cs.extent("y")))
+    _, _, mask = sphere_refraction(K, W, H, CENTER, RADIUS, 1.5, SCREEN)
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    err = {k: (m.rho - exact)[inner & m.mask] for k, (m, _) in r.items()}
+    assert abs(err["split"].mean()) <= 0.003
+    assert np.abs(err["split"]).mean() <= 0.5 * np.abs(err["stacked"]).mean()
+    assert np.abs(err["split"]).mean() <= 0.01
 
 
 def view_of(mesh, tmp_path):
@@ -94,6 +149,14 @@ def view_of(mesh, tmp_path):
 def test_missing_mesh_is_a_clear_error(tmp_path):
     with pytest.raises(InputError, match="nope.ply"):
         render_calibration([view_of(tmp_path / "nope.ply", tmp_path)])
+
+
+def test_unknown_rho_estimator_is_refused_before_blender(tmp_path):
+    mesh = tmp_path / "m.ply"
+    trimesh.creation.icosphere(subdivisions=1, radius=10).export(mesh)
+    view = dataclasses.replace(view_of(mesh, tmp_path), rho_estimator="exact")
+    with pytest.raises(InputError, match="rho_estimator must be 'split' or 'glass'"):
+        render_calibration([view])
 
 
 @pytest.mark.blender
