@@ -1,0 +1,122 @@
+"""Tabletop scenes (issue 14, in progress): glass objects and distractors dropped on a table and settled by
+Bullet, seen from cameras on a shell around them.
+
+The table frame: millimetres, z up, the table top is the plane z = 0 centred at the origin. `drop_poses` places
+the bodies above the table, apart (their bounding spheres do not overlap) and randomly turned; `settle` lets them
+fall in Blender's rigid-body world (blender_scripts/settle.py) and returns their resting poses. Seeded: the same
+bodies and seed give the same poses. `camera_on_shell` / `sample_camera`: OpenCV cameras (X_cam = R X + t)
+looking at a point of interest from a distance and elevation range, rolled about the optical axis, kept when every
+target point projects into the image.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import project_posed, random_rotations
+
+
+@dataclass(frozen=True)
+class Body:
+    """One rigid body: a mesh file (mm) and its pose in the table frame (R model -> table, t in mm)."""
+
+    mesh_path: str
+    R: tuple
+    t: tuple
+
+
+def drop_poses(meshes: list, rng: np.random.Generator, area_half_mm: float, drop_mm: float = 20.0,
+               max_tries: int = 1000) -> list[Body]:
+    """Poses above the table: centres within the square |x|, |y| <= area_half_mm with no two bounding spheres
+    (about each mesh's centroid) overlapping in x, y, and every body's lowest point `drop_mm` above the table.
+    `meshes`: [(mesh_path, trimesh.Trimesh)]. An area too small for the bodies is an InputError."""
+    bodies, placed = [], []
+    for path, mesh in meshes:
+        V = np.asarray(mesh.vertices, np.float64)
+        c = V.mean(0)
+        r = float(np.linalg.norm(V - c, axis=1).max())
+        for _ in range(max_tries):
+            xy = rng.uniform(-area_half_mm, area_half_mm, 2)
+            if all(np.linalg.norm(xy - q) > r + rq for q, rq in placed):
+                break
+        else:
+            raise InputError(path, f"{len(meshes)} bodies do not fit apart on a {2 * area_half_mm:.0f} mm square "
+                                   "drop area")
+        R = random_rotations(1, rng)[0]
+        lowest = float(((V - c) @ R.T)[:, 2].min())
+        t = np.array([xy[0], xy[1], drop_mm - lowest]) - R @ c
+        placed.append((xy, r))
+        bodies.append(Body(str(path), tuple(map(tuple, R.tolist())), tuple(t.tolist())))
+    return bodies
+
+
+def settle(bodies: list[Body], table_half_mm: float, frames: int = 600, threads: int = 0,
+           work_dir=None) -> tuple[list[Body], dict]:
+    """Drop `bodies` onto the table; (their resting poses, {"frames", "settled", "moved_mm"})."""
+    from .render import run_blender_script
+
+    job = {"bodies": [{"mesh_path": b.mesh_path, "R": [list(r) for r in b.R], "t": list(b.t)} for b in bodies],
+           "table_half_mm": float(table_half_mm), "frames": int(frames)}
+    res = run_blender_script("settle.py", job, threads=threads, work_dir=work_dir)
+    out = [Body(b.mesh_path, tuple(map(tuple, r["R"])), tuple(r["t"])) for b, r in zip(bodies, res["bodies"],
+                                                                                        strict=True)]
+    return out, {k: res[k] for k in ("frames", "settled", "moved_mm")}
+
+
+def posed_vertices(body: Body, mesh) -> np.ndarray:
+    """The mesh's vertices in the table frame (mm)."""
+    return np.asarray(mesh.vertices, np.float64) @ np.asarray(body.R).T + np.asarray(body.t)
+
+
+def check_camera_ranges(where: str, distance_mm, elevation_deg, roll_deg) -> None:
+    """One line naming the first impossible range (`where`: the config file or caller)."""
+    for key, (lo, hi), low, high in (("distance_mm", distance_mm, 1e-9, np.inf),
+                                     ("elevation_deg", elevation_deg, -90.0, 90.0),
+                                     ("roll_deg", roll_deg, -180.0, 180.0)):
+        if not lo <= hi:
+            raise InputError(where, f"camera {key}: min {lo} > max {hi}")
+        if lo < low or hi > high:
+            raise InputError(where, f"camera {key}: [{lo}, {hi}] is outside [{low}, {high}]")
+
+
+def camera_on_shell(target, distance_mm: float, azimuth_deg: float, elevation_deg: float,
+                    roll_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of an OpenCV camera (x right, y down, z forward; X_cam = R X + t) at `distance_mm` from `target`,
+    seen from `elevation_deg` above the table plane and `azimuth_deg` about z, rolled by `roll_deg` about its
+    optical axis (at roll 0 the image's up is the world's up)."""
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    direction = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])   # target -> camera
+    eye = np.asarray(target, np.float64) + distance_mm * direction
+    z = -direction
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    if np.linalg.norm(x) < 1e-9:                  # straight down or up: any horizontal x
+        x = np.array([np.cos(az + np.pi / 2), np.sin(az + np.pi / 2), 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(np.radians(roll_deg)), np.sin(np.radians(roll_deg))
+    x, y = c * x + s * y, -s * x + c * y
+    R = np.stack([x, y, z])
+    return R, -R @ eye
+
+
+def sample_camera(rng: np.random.Generator, K, width: int, height: int, target, points, distance_mm,
+                  elevation_deg, roll_deg=(0.0, 0.0), margin_px: float = 0.0, max_tries: int = 200,
+                  where: str = "camera") -> tuple[np.ndarray, np.ndarray]:
+    """A camera on the shell around `target` (uniform azimuth, distance and elevation in their ranges) from which
+    every point of `points` (N, 3, table frame, mm) lies in front and inside the image (margin_px from the
+    border). No such camera in max_tries draws: InputError naming `where`."""
+    check_camera_ranges(where, distance_mm, elevation_deg, roll_deg)
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    for _ in range(max_tries):
+        R, t = camera_on_shell(target, rng.uniform(*distance_mm), rng.uniform(0.0, 360.0),
+                               rng.uniform(*elevation_deg), rng.uniform(*roll_deg))
+        if ((P @ R.T + t)[:, 2] <= 0).any():
+            continue
+        uv = project_posed(K, R, t, P)
+        if ((uv >= margin_px) & (uv <= np.array([width - 1, height - 1]) - margin_px)).all():
+            return R, t
+    raise InputError(where, f"no camera at {distance_mm[0]}-{distance_mm[1]} mm, elevation {elevation_deg[0]}-"
+                            f"{elevation_deg[1]} deg keeps the objects in the {width}x{height} image "
+                            f"({max_tries} draws): move the cameras back or narrow the objects' area")

@@ -1,0 +1,111 @@
+"""Tabletop scenes (issue 14, in progress): bodies dropped on a table by Blender's rigid-body world, cameras on a
+shell around them."""
+import numpy as np
+import pytest
+import trimesh
+
+from matting_render.errors import InputError
+from matting_render.geometry import project_posed
+from matting_render.models import centre, procedural
+from matting_render.tabletop import camera_on_shell, drop_poses, posed_vertices, sample_camera, settle
+
+TABLE_HALF = 400.0
+
+
+@pytest.fixture(scope="module")
+def meshes(tmp_path_factory):
+    """Three glass stand-ins (a bottle rolls, a mug has a handle, a cup) and two boxes as distractors."""
+    tmp = tmp_path_factory.mktemp("bodies")
+    out = []
+    for name in ["bottle_0", "mug_0", "cup_0"]:
+        m = centre(procedural(name)[0])
+        m.export(tmp / f"{name}.ply")
+        out.append((str(tmp / f"{name}.ply"), m))
+    for j, ext in enumerate([[40, 30, 25], [30, 30, 60]]):
+        m = trimesh.creation.box(extents=ext)
+        m.export(tmp / f"box{j}.ply")
+        out.append((str(tmp / f"box{j}.ply"), m))
+    return out
+
+
+@pytest.fixture(scope="module")
+def settled(meshes):
+    bodies = drop_poses(meshes, np.random.default_rng(0), 150.0)
+    return bodies, settle(bodies, TABLE_HALF)
+
+
+def test_camera_on_the_shell_looks_at_the_target():
+    target = np.array([10.0, -20.0, 30.0])
+    for az, el, roll in [(0, 30, 0), (135, 60, 15), (250, 89.9, -40), (40, 90, 0)]:
+        R, t = camera_on_shell(target, 500.0, az, el, roll)
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1.0)
+        assert np.allclose(R @ target + t, [0, 0, 500.0])            # on the optical axis, 500 mm ahead
+        eye = -R.T @ t
+        assert np.isclose(np.degrees(np.arcsin((eye - target)[2] / 500.0)), el)
+    R, t = camera_on_shell(target, 500.0, 0, 30, 0)                 # roll 0: the world's up is the image's up
+    up = project_posed([[500, 0, 320], [0, 500, 240], [0, 0, 1]], R, t, np.array([target, target + [0, 0, 50]]))
+    assert up[1, 1] < up[0, 1] and np.isclose(up[1, 0], up[0, 0])
+
+
+def test_sampled_cameras_keep_every_point_in_the_image():
+    K = [[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]
+    pts = np.array([[-80, -60, 0], [90, 70, 0], [0, 0, 120], [60, -90, 40]], float)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        R, t = sample_camera(rng, K, 640, 480, pts.mean(0), pts, (500, 900), (20, 70), (-30, 30), margin_px=8)
+        uv = project_posed(K, R, t, pts)
+        assert (uv >= 8).all() and (uv <= [631, 471]).all()
+
+
+def test_impossible_camera_ranges_are_one_line_errors():
+    K = [[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]
+    pts = np.array([[-300, -300, 0], [300, 300, 0]], float)
+    rng = np.random.default_rng(0)
+    for kw, msg in [(dict(distance_mm=(900, 500)), "distance_mm: min 900 > max 500"),
+                    (dict(elevation_deg=(20, 95)), r"elevation_deg: \[20, 95\] is outside \[-90.0, 90.0\]"),
+                    (dict(distance_mm=(100, 150)), "no camera at 100-150 mm")]:
+        args = dict(distance_mm=(500, 900), elevation_deg=(20, 70), where="tabletop.yaml") | kw
+        with pytest.raises(InputError, match=msg) as e:
+            sample_camera(rng, K, 640, 480, pts.mean(0), pts, **args)
+        assert e.value.path == "tabletop.yaml"
+
+
+def test_drop_poses_start_apart_above_the_table(meshes):
+    bodies = drop_poses(meshes, np.random.default_rng(2), 150.0, drop_mm=20.0)
+    for b, (_, m) in zip(bodies, meshes, strict=True):
+        assert np.isclose(posed_vertices(b, m)[:, 2].min(), 20.0)
+    for i in range(len(bodies)):
+        for j in range(i):
+            vi, vj = posed_vertices(bodies[i], meshes[i][1]), posed_vertices(bodies[j], meshes[j][1])
+            assert trimesh.boolean.intersection([trimesh.Trimesh(vi, meshes[i][1].faces),
+                                                 trimesh.Trimesh(vj, meshes[j][1].faces)],
+                                                engine="manifold").volume < 1e-6
+
+
+def test_an_area_too_small_for_the_bodies_is_refused(meshes):
+    with pytest.raises(InputError, match="do not fit apart on a 40 mm square drop area"):
+        drop_poses(meshes, np.random.default_rng(0), 20.0)
+
+
+@pytest.mark.blender
+def test_settled_bodies_rest_on_the_table_without_interpenetrating(meshes, settled):
+    _, (rest, info) = settled
+    assert info["settled"] and info["frames"] < 600
+    posed = [trimesh.Trimesh(posed_vertices(b, m), m.faces) for b, (_, m) in zip(rest, meshes, strict=True)]
+    for p in posed:
+        # on the table (Bullet's 0.2 mm collision margin), not beside it or below it
+        assert 0.0 <= p.vertices[:, 2].min() <= 0.5
+        assert np.abs(p.vertices[:, :2]).max() < TABLE_HALF
+    for i in range(len(posed)):
+        for j in range(i):
+            inter = trimesh.boolean.intersection([posed[i], posed[j]], engine="manifold")
+            assert inter.volume < 1e-3, (i, j, inter.volume)
+
+
+@pytest.mark.blender
+def test_the_same_seed_gives_the_same_poses(meshes, settled):
+    bodies, (rest, _) = settled
+    again, _ = settle(drop_poses(meshes, np.random.default_rng(0), 150.0), TABLE_HALF)
+    assert [b.t for b in drop_poses(meshes, np.random.default_rng(0), 150.0)] == [b.t for b in bodies]
+    for a, b in zip(rest, again, strict=True):
+        assert np.allclose(a.R, b.R, atol=1e-9) and np.allclose(a.t, b.t, atol=1e-6)
