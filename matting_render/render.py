@@ -19,6 +19,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,6 +87,33 @@ class SceneObject:
 
 
 @dataclass
+class AreaLight:
+    """A square area light above a table (table frame, mm), facing the table's centre."""
+
+    position: list
+    size_mm: float
+    power_w: float
+    color: list
+
+
+@dataclass
+class Tabletop:
+    """A table under a SceneImage's bodies, lit by a sky and area lights, instead of the calibration screen.
+    The table frame: z up, its top the plane z = 0, centred at the origin (docs/SCENES.md)."""
+
+    R: list               # table frame -> OpenCV camera
+    t: list               # mm
+    half_mm: float        # the table top is 2 half_mm square
+    colors: list          # two linear RGB colours of its procedural texture
+    roughness: float
+    texture_cells_per_m: float
+    sun_elevation_deg: float
+    sun_azimuth_deg: float
+    sky_strength: float
+    area_lights: list[AreaLight] = field(default_factory=list)
+
+
+@dataclass
 class SceneImage:
     """One dataset image of `blender_scripts/render_scene.py`: glass objects and distractors in front of the
     background image shown on the calibration screen; writes `out_dir/raw.npz`."""
@@ -106,6 +134,7 @@ class SceneImage:
     margin: int = 0       # code-space margin (px) the screen extends beyond the image
     seed: int = 0         # Cycles seed of the RGB render
     max_bounces: int = 16
+    tabletop: Tabletop | None = None   # set: bodies on a table under a sky, no screen (background unused)
 
 
 def from_dict(cls, data, where: str | None = None):
@@ -127,6 +156,10 @@ def from_dict(cls, data, where: str | None = None):
 
 
 def _field_value(tp, value, where: str):
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):     # X | None
+        if value is None:
+            return None
+        tp = next(a for a in typing.get_args(tp) if a is not type(None))
     if dataclasses.is_dataclass(tp):
         return from_dict(tp, value, where)
     if typing.get_origin(tp) is list and dataclasses.is_dataclass(typing.get_args(tp)[0]):
@@ -161,11 +194,19 @@ def run_blender_script(script: str, job: dict, threads: int = 0, quiet: bool = T
         job_path, result_path = folder / f"{stem}_job.json", folder / f"{stem}_result.json"
         result_path.unlink(missing_ok=True)  # a stale result must not pass for this run's
         job_path.write_text(json.dumps(dict(job, threads=threads, result_path=str(result_path))))
-        env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        proc = subprocess.run(
-            [sys.executable, str(BLENDER_SCRIPTS / script), str(job_path)],
-            env=env, capture_output=quiet, text=True,
-        )
+        # Blender's own temp folder inside the job folder: a killed run (several workers: a Blender process is
+        # always in flight) leaves it where the next run cleans up, not in the system's temp
+        blender_tmp = folder / f"{stem}_tmp"
+        blender_tmp.mkdir(exist_ok=True)
+        env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                   TMPDIR=str(blender_tmp), TEMP=str(blender_tmp), TMP=str(blender_tmp))
+        try:
+            proc = subprocess.run(
+                [sys.executable, str(BLENDER_SCRIPTS / script), str(job_path)],
+                env=env, capture_output=quiet, text=True,
+            )
+        finally:
+            shutil.rmtree(blender_tmp, ignore_errors=True)
         result = json.loads(result_path.read_text()) if result_path.is_file() else {}
         warnings = result.pop("warnings", [])
         for line in warnings if quiet else []:       # Blender printed them itself when not quiet
