@@ -7,8 +7,11 @@ Job: {"images": [SceneImage as dict, ...], "threads": N}, each image rebuilt int
   index     HxW int16: object pass index of the first surface hit (0 screen / nothing, k+1 instance k,
             1000+j distractor j), one exact ray per pixel centre;
   position  HxWx3 float32: OpenCV camera coordinates (mm) of that first hit (Position pass);
-  and, when the image has more than one body, amodal_index_k / amodal_position_k per instance k (rendered with
-  every other body hidden). With a single body the full-scene passes are the amodal ones.
+  and, when the image has more than one body (or a table), amodal_index_k / amodal_position_k per instance k
+  (rendered with every other body and the table hidden). With a single body the full-scene passes are the amodal
+  ones.
+A tabletop image (`SceneImage.tabletop`, docs/SCENES.md) has no screen: a textured table (index 2000), Cycles'
+sky with its zenith along the table's up and area lights; every pass covers the whole frame.
 The background screen is the Gray-code calibration screen (bcommon.Screen) in photo mode, so pixel
 (u, v) of the background image is what the camera sees at (u, v) without the objects, exactly as in the matte.
 """
@@ -52,7 +55,10 @@ def diffuse_material(name, color):
 
 
 def set_world(scene, color, strength):
-    bg = scene.world.node_tree.nodes["Background"]
+    nt = scene.world.node_tree
+    bg = nt.nodes["Background"]
+    for link in list(bg.inputs["Color"].links):    # a tabletop image's sky
+        nt.links.remove(link)
     bg.inputs["Color"].default_value = (*color, 1.0)
     bg.inputs["Strength"].default_value = float(strength)
 
@@ -113,12 +119,100 @@ def show_background(scene, img: SceneImage, cache):
     """The background image on the (cached) screen, the world colour and the image's lights; returns the lights."""
     screen = cache.get("screen") or bc.Screen(scene)
     cache["screen"] = screen
+    bc.set_hidden(screen.obj, False)     # a tabletop image of the chunk hid it
     screen.obj.pass_index = 0
     cs = CodeSpace(img.width, img.height, 1, img.margin)
     screen.place(img.K, cs, img.screen_depth)
     screen.show_photo(img.background, img.width, img.height)
     set_world(scene, img.world_color, img.world_strength)
     return add_lights(scene, img.lights)
+
+
+TABLE_INDEX = 2000
+
+
+def show_tabletop(scene, img: SceneImage, cache):
+    """The table (pass index TABLE_INDEX), a sky oriented by the table's up and the area lights; returns the
+    objects to remove after the image. The calibration screen is hidden."""
+    tab = img.tabletop
+    if "screen" in cache:
+        bc.set_hidden(cache["screen"].obj, True)
+    h = tab.half_mm
+    V = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], np.float64)
+    table = bc.mesh_object(scene, "table", V, np.array([[0, 1, 2], [0, 2, 3]]))
+    table.matrix_world = bc.pose_matrix(tab.R, tab.t)
+    table.pass_index = TABLE_INDEX
+    bc.set_material(table, table_material(tab))
+    set_sky(scene, tab)
+    lights = [area_light(scene, tab, i, L) for i, L in enumerate(tab.area_lights)]
+    return [table] + lights
+
+
+def table_material(tab):
+    """Principled BSDF, a noise texture mixing the table's two colours, its roughness."""
+    mat = bpy.data.materials.new("table")
+    bc.enable_nodes(mat)
+    nt = mat.node_tree
+    bsdf = nt.nodes.get("Principled BSDF")
+    bsdf.inputs["Roughness"].default_value = tab.roughness
+    noise = nt.nodes.new("ShaderNodeTexNoise")
+    noise.inputs["Scale"].default_value = tab.texture_cells_per_m
+    coord = nt.nodes.new("ShaderNodeTexCoord")
+    nt.links.new(coord.outputs["Object"], noise.inputs["Vector"])
+    ramp = nt.nodes.new("ShaderNodeValToRGB")
+    for el, c in zip(ramp.color_ramp.elements, tab.colors, strict=True):
+        el.color = (*c, 1.0)
+    nt.links.new(noise.outputs["Fac"], ramp.inputs["Fac"])
+    nt.links.new(ramp.outputs["Color"], bsdf.inputs["Base Color"])
+    return mat
+
+
+def _table_to_blender(tab) -> np.ndarray:
+    """Rotation of table-frame directions into Blender world directions."""
+    return bc.CV_TO_BLENDER @ np.asarray(tab.R, np.float64).reshape(3, 3)
+
+
+def set_sky(scene, tab):
+    """Cycles' physical sky (multiple scattering) whose zenith is the table's up."""
+    nt = scene.world.node_tree
+    for n in [n for n in nt.nodes if n.bl_idname in ("ShaderNodeTexSky", "ShaderNodeMapping",
+                                                     "ShaderNodeTexCoord")]:
+        nt.nodes.remove(n)
+    sky = nt.nodes.new("ShaderNodeTexSky")
+    sky.sky_type = "MULTIPLE_SCATTERING"
+    sky.sun_elevation = np.radians(tab.sun_elevation_deg)
+    sky.sun_rotation = np.radians(tab.sun_azimuth_deg)
+    coord = nt.nodes.new("ShaderNodeTexCoord")
+    mapping = nt.nodes.new("ShaderNodeMapping")
+    mapping.vector_type = "VECTOR"
+    from mathutils import Matrix
+    mapping.inputs["Rotation"].default_value = Matrix(_table_to_blender(tab).T.tolist()).to_euler("XYZ")
+    nt.links.new(coord.outputs["Generated"], mapping.inputs[0])      # Vector
+    nt.links.new(mapping.outputs[0], sky.inputs[0])
+    bg = nt.nodes["Background"]
+    nt.links.new(sky.outputs["Color"], bg.inputs["Color"])
+    bg.inputs["Strength"].default_value = float(tab.sky_strength)
+
+
+def area_light(scene, tab, i: int, L):
+    """A square area light at L.position (table frame), facing the table's centre."""
+    data = bpy.data.lights.new(f"area_{i}", type="AREA")
+    data.energy = L.power_w
+    data.color = tuple(L.color)
+    data.size = L.size_mm * bc.MM
+    o = bpy.data.objects.new(f"area_{i}", data)
+    p = np.asarray(L.position, np.float64)
+    z = p / np.linalg.norm(p)                     # the light's local +z points away from the centre
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    R_table = np.stack([x, np.cross(z, x), z], 1)
+    from mathutils import Matrix
+    M = np.eye(4)
+    M[:3, :3] = _table_to_blender(tab) @ R_table
+    M[:3, 3] = bc.CV_TO_BLENDER @ (np.asarray(tab.R) @ p + np.asarray(tab.t)) * bc.MM
+    o.matrix_world = Matrix(M.tolist())
+    scene.collection.objects.link(o)
+    return o
 
 
 def add_bodies(scene, img: SceneImage, cache):
@@ -148,8 +242,9 @@ def add_bodies(scene, img: SceneImage, cache):
     return bodies, boxes
 
 
-def render_data(scene, img: SceneImage, bodies, boxes, roi, out: Path, threads) -> dict:
-    """index / position of the whole scene and, with several bodies, of each instance alone (amodal)."""
+def render_data(scene, img: SceneImage, bodies, boxes, roi, out: Path, threads, hide_for_amodal=()) -> dict:
+    """index / position of the whole scene and, with several bodies or a table (`hide_for_amodal`), of each
+    instance alone (amodal)."""
     W, H = img.width, img.height
     # One exact ray per pixel centre; first-hit passes need no bounces.
     bc.setup_cycles(scene, samples=1, threads=threads, exact_pixels=True, max_bounces=0)
@@ -157,16 +252,16 @@ def render_data(scene, img: SceneImage, bodies, boxes, roi, out: Path, threads) 
     bc.set_border(scene, roi, W, H)
     idx, pos = data_passes(scene, bc.render_exr(scene, out / "data.exr"))
     arrays = {"index": paste(idx, roi, W, H, 0), "position": paste(pos, roi, W, H, 0.0)}
-    if len(bodies) > 1:
+    if len(bodies) > 1 or hide_for_amodal:
         for k, obj in enumerate(bodies[:len(img.objects)]):
-            for o in bodies:
+            for o in list(bodies) + list(hide_for_amodal):
                 o.hide_render = o is not obj
             r = union_roi([boxes[k]], W, H)
             bc.set_border(scene, r, W, H)
             idx, pos = data_passes(scene, bc.render_exr(scene, out / f"amodal_{k}.exr"))
             arrays[f"amodal_index_{k}"] = paste(idx, r, W, H, 0)
             arrays[f"amodal_position_{k}"] = paste(pos, r, W, H, 0.0)
-        for o in bodies:
+        for o in list(bodies) + list(hide_for_amodal):
             o.hide_render = False
     return arrays
 
@@ -178,6 +273,8 @@ def render_rgb(scene, img: SceneImage, roi, out: Path, threads) -> np.ndarray:
     bc.enable_passes(scene)
     bc.set_border(scene, roi, img.width, img.height)
     passes = bc.render_exr(scene, out / "rgb.exr")
+    if img.tabletop:
+        return np.ascontiguousarray(passes["Combined"][..., :3], dtype=np.float32)
     rgb = background_values(img.background)
     x0, y0, x1, y1 = roi
     rgb[y0:y1, x0:x1] = passes["Combined"][..., :3]
@@ -212,14 +309,15 @@ def render_image(scene, img: SceneImage, cache, threads) -> dict:
     out = Path(img.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cam = bc.setup_camera(scene, img.K, img.width, img.height)
-    lights = show_background(scene, img, cache)
+    lights = show_tabletop(scene, img, cache) if img.tabletop else show_background(scene, img, cache)
     stage_s = {"background": lap()}
     bodies, boxes = add_bodies(scene, img, cache)
     # Only the box around the bodies is rendered; elsewhere the camera sees the emissive screen alone, i.e. the
-    # background image itself (index 0, no position).
-    roi = union_roi(boxes, img.width, img.height)
+    # background image itself (index 0, no position). A tabletop image is rendered whole.
+    roi = [0, 0, img.width, img.height] if img.tabletop else union_roi(boxes, img.width, img.height)
     stage_s["bodies"] = lap()
-    arrays = render_data(scene, img, bodies, boxes, roi, out, threads)
+    arrays = render_data(scene, img, bodies, boxes, roi, out, threads, hide_for_amodal=lights[:1]
+                         if img.tabletop else [])
     stage_s["passes"] = lap()
     arrays["rgb"] = render_rgb(scene, img, roi, out, threads)
     stage_s["rgb"] = lap()

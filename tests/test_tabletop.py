@@ -109,3 +109,51 @@ def test_the_same_seed_gives_the_same_poses(meshes, settled):
     assert [b.t for b in drop_poses(meshes, np.random.default_rng(0), 150.0)] == [b.t for b in bodies]
     for a, b in zip(rest, again, strict=True):
         assert np.allclose(a.R, b.R, atol=1e-9) and np.allclose(a.t, b.t, atol=1e-6)
+
+
+@pytest.mark.blender
+def test_tabletop_image_masks_visibility_and_the_unoccluded_matte(tmp_path):
+    """Two glass balls on a table, the front one hiding part of the rear one, under a sky and an area light.
+    The index pass gives the rear ball's visible mask without the front ball's pixels; its amodal mask and its
+    matte (rendered alone in the calibration setup) are the whole silhouette."""
+    import dataclasses
+
+    from matting_render.decode import decode_folder
+    from matting_render.render import (
+        AreaLight,
+        MatteView,
+        SceneImage,
+        SceneObject,
+        Tabletop,
+        render_calibration,
+        run_blender_script,
+    )
+
+    W, H, K = 160, 120, [[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]]
+    ball = tmp_path / "ball.ply"
+    trimesh.creation.icosphere(subdivisions=4, radius=30.0).export(ball)
+    R_ct, t_ct = camera_on_shell([0.0, 40.0, 30.0], 400.0, -90.0, 10.0)
+    centres = [np.array([0.0, 0.0, 30.0]), np.array([0.0, 80.0, 30.0])]          # front, rear
+    objects = [SceneObject(str(ball), R_ct.tolist(), (R_ct @ c + t_ct).tolist(), 1.5) for c in centres]
+    table = Tabletop(R=R_ct.tolist(), t=t_ct.tolist(), half_mm=400.0, colors=[[0.6, 0.4, 0.2], [0.3, 0.2, 0.1]],
+                     roughness=0.5, texture_cells_per_m=20.0, sun_elevation_deg=40.0, sun_azimuth_deg=30.0,
+                     sky_strength=0.5, area_lights=[AreaLight([200.0, -300.0, 600.0], 300.0, 80.0, [1, 1, 1])])
+    img = SceneImage(out_dir=str(tmp_path / "img"), K=K, width=W, height=H, screen_depth=0.0, background="",
+                     world_color=[0, 0, 0], world_strength=0.0, rgb_samples=8, denoise=False, objects=objects,
+                     tabletop=table)
+    run_blender_script("render_scene.py", {"images": [dataclasses.asdict(img)]})
+    raw = np.load(tmp_path / "img" / "raw.npz")
+    idx = raw["index"]
+    assert {1, 2, 2000} <= set(np.unique(idx).tolist())
+    assert (raw["position"][idx == 2000][:, 2] > 0).all()              # the table is in the depth
+    assert np.isfinite(raw["rgb"]).all() and raw["rgb"][idx == 2000].mean() > 0.01
+    visib_rear, amodal_rear = idx == 2, raw["amodal_index_1"] == 2
+    hidden = amodal_rear & ~visib_rear
+    assert visib_rear.sum() > 50 and hidden.sum() > 50
+    assert not (visib_rear & ~amodal_rear).any()
+    assert (idx[hidden] == 1).all()                                      # hidden by the front ball, nothing else
+    view = MatteView(mesh_path=str(ball), R=objects[1].R, t=objects[1].t, K=K, width=W, height=H,
+                     out_dir=str(tmp_path / "matte"), screen_depth=float(objects[1].t[2]) + 150.0)
+    render_calibration([view])
+    matte = decode_folder(view.out_dir)
+    assert (matte.mask ^ amodal_rear).sum() <= 2
