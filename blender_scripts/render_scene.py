@@ -31,18 +31,9 @@ import numpy as np  # noqa: E402
 from matting_render.graycode import CodeSpace  # noqa: E402
 from matting_render.normals import read_shading_mesh  # noqa: E402
 from matting_render.render import SceneImage, from_dict  # noqa: E402
-from matting_render.scene import Distractor  # noqa: E402
+from matting_render.scene import distractor_mesh  # noqa: E402
 
 DISTRACTOR_INDEX = 1000
-
-
-def distractor_mesh(d: Distractor):
-    import trimesh
-    sx, sy, sz = d.size
-    if d.kind == "box":
-        return trimesh.creation.box(extents=[sx, sy, sz])
-    m = trimesh.creation.cylinder(radius=sx / 2, height=sz, sections=48)
-    return m
 
 
 def diffuse_material(name, color):

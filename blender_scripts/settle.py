@@ -76,10 +76,10 @@ def main(job):
         rb = add_rigid(scene, obj, "ACTIVE")
         rb.collision_shape = "CONVEX_HULL"
         rb.mass = max(1e-3, float(abs(tm.volume)) * 2.5e-6)    # glass, 2.5 g/cm^3 (kg)
-        rb.linear_damping, rb.angular_damping = 0.2, 0.6   # no rolling friction in Blender: a bottle would roll on
+        rb.linear_damping, rb.angular_damping = 0.2, 0.8   # no rolling friction in Blender: a bottle would roll on
         # Bullet puts a body to sleep once slower than these for a while: resting poses, exactly still
         rb.use_deactivation = True
-        rb.deactivate_linear_velocity, rb.deactivate_angular_velocity = 0.004, 0.05
+        rb.deactivate_linear_velocity, rb.deactivate_angular_velocity = 0.01, 0.1
         bodies.append(obj)
     history = []
     frame = 1
@@ -103,9 +103,14 @@ def box_arrays(hx, hy, depth):
 def max_motion(a, b):
     """Largest translation (mm) and rotation (deg) of any body between two pose lists."""
     dt = max(float(np.linalg.norm(tb - ta)) for (_, ta), (_, tb) in zip(a, b, strict=True))
-    dr = max(float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
-             for (Ra, _), (Rb, _) in zip(a, b, strict=True))
+    dr = max(rotation_deg(Ra.T @ Rb) for (Ra, _), (Rb, _) in zip(a, b, strict=True))
     return dt, dr
+
+
+def rotation_deg(R) -> float:
+    """Angle of R, atan2(sin, cos): arccos of the trace alone reads 0.03 deg for float32 identity matrices."""
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+    return float(np.degrees(np.arctan2(np.linalg.norm(w), (np.trace(R) - 1) / 2)))
 
 
 def still(a, b) -> bool:

@@ -60,6 +60,15 @@ class SceneConfig:
     screen_offset_mm: float = 150.0                     # screen this far behind the farthest object surface
     screen_depth_mm: float | None = None                # fixed screen depth instead (camera z, mm)
     max_tries: int = 200                                # pose resamples before giving up on an image
+    # kind: screen (objects in front of the calibration screen) | tabletop (docs/SCENES.md: dropped on a table,
+    # camera on a shell at distance_mm from the objects' centre and elevation_deg above the table)
+    kind: str = "screen"
+    table_half_mm: float = 400.0                        # tabletop: the table is 2x this square
+    drop_area_mm: float = 120.0                         # tabletop: bodies dropped within +- this of the centre
+    roll_deg: tuple[float, float] = (0.0, 0.0)          # tabletop: camera roll about its optical axis
+    sky_strength: tuple[float, float] = (0.01, 0.04)    # tabletop: Cycles' physical sky (its sun is bright)
+    sun_elevation_deg: tuple[float, float] = (15.0, 75.0)
+    area_lights: tuple[int, int] = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -191,7 +200,20 @@ def _parse_scene(P: Path, data) -> SceneConfig:
         "min_visible_fraction": lambda w, v: number(P, w, v, float, 0.0, 1.0),
         "screen_offset_mm": lambda w, v: number(P, w, v, float, 0.0, lo_open=True),
         "screen_depth_mm": lambda w, v: None if v is None else number(P, w, v, float, 0.0, lo_open=True),
-        "max_tries": lambda w, v: number(P, w, v, int, 1)})
+        "max_tries": lambda w, v: number(P, w, v, int, 1),
+        "kind": lambda w, v: choice(P, w, v, ("screen", "tabletop")),
+        "table_half_mm": lambda w, v: number(P, w, v, float, 0.0, lo_open=True),
+        "drop_area_mm": lambda w, v: number(P, w, v, float, 0.0, lo_open=True),
+        "roll_deg": lambda w, v: number_range(P, w, v, float, -180.0),
+        "sky_strength": lambda w, v: number_range(P, w, v, float, 0.0),
+        "sun_elevation_deg": lambda w, v: number_range(P, w, v, float, 0.0),
+        "area_lights": lambda w, v: number_range(P, w, v, int, 0)})
+    if scene.kind == "tabletop":
+        from .tabletop import check_camera_ranges
+        check_camera_ranges(P, scene.distance_mm, scene.elevation_deg, scene.roll_deg)
+        if scene.drop_area_mm >= scene.table_half_mm:
+            raise InputError(P, f"scene.drop_area_mm: {scene.drop_area_mm} mm reaches beyond the table "
+                                f"(table_half_mm {scene.table_half_mm})")
     # every object centre lies at camera z >= distance_mm[0] and has a volume: a screen there or nearer is
     # never behind all of them (scene.sample_scene would redraw until it gives up)
     if scene.screen_depth_mm is not None and scene.screen_depth_mm <= scene.distance_mm[0]:

@@ -117,6 +117,17 @@ class Renderer:
         self.geoms = {m.obj_id: sc.model_geom(m.mesh) for m in models}
         self.backgrounds = BackgroundSource(cfg.render.backgrounds_dir if cfg.render.backgrounds == "dir" else None)
 
+    def sample(self, task: Task, work: Path):
+        """The task's scene; a tabletop scene is settled by physics here."""
+        from . import scene as sc
+        from .tabletop import sample_tabletop
+
+        seed = self.cfg.splits[task.split].seed
+        if self.cfg.scene.kind == "screen":
+            return sc.sample_scene(self.cfg, self.geoms, seed, task.im_id)
+        models = {i: (self.mesh_path(i), m.mesh) for i, m in self.models.items()}
+        return sample_tabletop(self.cfg, models, seed, task.im_id, work, threads=self.threads)
+
     def mesh_path(self, obj_id: int) -> str:
         return str(bop.model_path(self.out, obj_id))
 
@@ -127,8 +138,9 @@ class Renderer:
         from .render import MatteView, SceneImage, SceneObject
 
         cfg, cam = self.cfg, self.cfg.camera
-        bg = self.backgrounds.srgb(cam.width, cam.height, np.random.default_rng(s.background_seed))
-        write_png(work / "background.png", (bg * 255 + 0.5).astype(np.uint8))
+        if cfg.scene.kind == "screen":
+            bg = self.backgrounds.srgb(cam.width, cam.height, np.random.default_rng(s.background_seed))
+            write_png(work / "background.png", (bg * 255 + 0.5).astype(np.uint8))
         image = SceneImage(
             out_dir=str(work), K=cam.K, width=cam.width, height=cam.height, screen_depth=s.screen_depth,
             background=str(work / "background.png"), margin=cfg.render.code_margin, world_color=s.world_color,
@@ -136,7 +148,8 @@ class Renderer:
             objects=[SceneObject(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, ior=self.models[i.obj_id].ior,
                                   crease_deg=cfg.render.crease_deg)
                      for i in s.instances],
-            rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise, seed=s.background_seed % 65536)
+            rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise, seed=s.background_seed % 65536,
+            tabletop=s.tabletop)
         views = [MatteView(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, K=cam.K, width=cam.width,
                            height=cam.height, out_dir=str(work / f"matte_{k}"), screen_depth=s.screen_depth,
                            ior=self.models[i.obj_id].ior, subpixel=cfg.render.code_subpixel,
@@ -148,7 +161,6 @@ class Renderer:
         return image, views
 
     def render_chunk(self, tasks: list[Task]) -> list[dict]:
-        from . import scene as sc
         from .render import render_chunk
 
         work = {t: work_dir(self.out, t) for t in tasks}
@@ -156,7 +168,7 @@ class Renderer:
         for t in tasks:
             shutil.rmtree(work[t], ignore_errors=True)
             work[t].mkdir(parents=True)
-            scenes[t] = sc.sample_scene(self.cfg, self.geoms, self.cfg.splits[t.split].seed, t.im_id)
+            scenes[t] = self.sample(t, work[t])
             image, image_views = self.jobs(scenes[t], work[t])
             images.append(image)
             views += image_views
@@ -229,6 +241,8 @@ class Renderer:
         rfa = rfa_entry(inst.obj_id, screen_depth, m.ior, man, matte, cfg.render.rho_samples, blender,
                         rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise,
                         crease_deg=cfg.render.crease_deg)
+        if cfg.scene.kind == "tabletop":    # the RGB is not the matte over a screen image (reflow6d.data)
+            rfa["scene"] = "tabletop"
         return gt, info, rfa
 
 

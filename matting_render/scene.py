@@ -35,6 +35,15 @@ class Distractor:
     color: list       # linear RGB
 
 
+def distractor_mesh(d: Distractor):
+    """The distractor's mesh (mm, centred at its origin): a box of its size, or a cylinder (48 sections)."""
+    import trimesh
+    sx, _, sz = d.size
+    if d.kind == "box":
+        return trimesh.creation.box(extents=list(d.size))
+    return trimesh.creation.cylinder(radius=sx / 2, height=sz, sections=48)
+
+
 @dataclass
 class Light:
     position: list    # camera frame, mm
@@ -52,6 +61,7 @@ class Scene:
     world_color: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
     world_strength: float = 0.0
     background_seed: int = 0
+    tabletop: object = None            # render.Tabletop of a tabletop scene (docs/SCENES.md), else None
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -120,3 +120,82 @@ def sample_camera(rng: np.random.Generator, K, width: int, height: int, target, 
     raise InputError(where, f"no camera at {distance_mm[0]}-{distance_mm[1]} mm, elevation {elevation_deg[0]}-"
                             f"{elevation_deg[1]} deg keeps the objects in the {width}x{height} image "
                             f"({max_tries} draws): move the cameras back or narrow the objects' area")
+
+
+# ------------------------------------------------------------------------------------------ whole scenes
+DROP_TRIES = 5
+def sample_tabletop(cfg, models: dict, split_seed: int, im_id: int, work, threads: int = 0):
+    """The tabletop scene of image `im_id` (docs/SCENES.md): glass objects (objects_per_image, drawn from
+    `models`) and distractors dropped and settled on the table, a camera on the shell
+    around the glass objects' centre that keeps every one at least min_visible_fraction visible (bounding-sphere
+    occlusion, as the screen scenes), the table's look, the sky and area lights. `models`: {obj_id: (mesh file,
+    trimesh in mm)}. Returns the scene.Scene in camera coordinates with its render.Tabletop. Distractor meshes
+    for the physics go to `work`."""
+    from pathlib import Path
+
+    from .render import AreaLight, Tabletop
+    from .scene import Distractor, Instance, Scene, distractor_mesh, visible_fraction
+
+    sc, cam = cfg.scene, cfg.camera
+    rng = np.random.default_rng([int(split_seed), int(im_id)])
+    obj_ids = sorted(models)
+    n_obj = int(rng.integers(sc.objects_per_image[0], sc.objects_per_image[1] + 1))
+    n_dis = int(rng.integers(sc.distractors[0], sc.distractors[1] + 1))
+    chosen = [int(obj_ids[rng.integers(len(obj_ids))]) for _ in range(n_obj)]
+    distractors = []
+    for j in range(n_dis):
+        kind = "box" if rng.uniform() < 0.5 else "cylinder"
+        size = rng.uniform(30, 90, size=3)
+        if kind == "cylinder":
+            size[1] = size[0]
+        d = Distractor(kind, size.tolist(), np.eye(3).tolist(), [0.0, 0.0, 0.0],
+                       rng.uniform(0.05, 0.9, size=3).tolist())
+        path = Path(work) / f"distractor_{j}.ply"
+        distractor_mesh(d).export(path)
+        distractors.append((d, str(path)))
+    meshes = [(str(models[i][0]), models[i][1]) for i in chosen] + [(p, distractor_mesh(d)) for d, p in distractors]
+    for _ in range(DROP_TRIES):     # a body still rocking after 10 s (a ball on a handle): drop them again
+        rest, info = settle(drop_poses(meshes, rng, sc.drop_area_mm), sc.table_half_mm, threads=threads,
+                            work_dir=Path(work) / "settle")
+        on_table = all(np.abs(posed_vertices(b, m)[:, :2]).max() < sc.table_half_mm
+                       for b, (_, m) in zip(rest, meshes, strict=True))
+        if info["settled"] and on_table:
+            break
+    else:
+        raise InputError(cfg.path, f"scene: image {im_id}'s bodies did not come to rest on the table in "
+                                   f"{DROP_TRIES} drops: widen table_half_mm or drop_area_mm")
+    posed = [posed_vertices(b, m) for b, (_, m) in zip(rest, meshes, strict=True)]
+    spheres = [(v.mean(0), float(np.linalg.norm(v - v.mean(0), axis=1).max())) for v in posed]
+    glass_pts = [v[:: max(1, len(v) // 800)] for v in posed[:n_obj]]
+    target = np.mean([c for c, _ in spheres[:n_obj]], axis=0)
+    for _ in range(sc.max_tries):
+        R, t = sample_camera(rng, cam.K, cam.width, cam.height, target, np.concatenate(glass_pts),
+                             sc.distance_mm, sc.elevation_deg, sc.roll_deg, margin_px=2.0, where=str(cfg.path))
+        cams = [(R @ c + t, r) for c, r in spheres]
+        if all(visible_fraction(cam.K, cam.width, cam.height, p @ R.T + t,
+                                [o for j, o in enumerate(cams) if j != k and o[0][2] < cams[k][0][2]])
+               >= sc.min_visible_fraction for k, p in enumerate(glass_pts)):
+            break
+    else:
+        raise InputError(cfg.path, f"scene: no camera keeps image {im_id}'s {n_obj} glass objects "
+                                   f"{sc.min_visible_fraction} visible: lower min_visible_fraction or "
+                                   "objects_per_image")
+
+    def to_camera(b):
+        return (R @ np.asarray(b.R)).tolist(), (R @ np.asarray(b.t) + t).tolist()
+
+    instances = [Instance(i, *to_camera(b)) for i, b in zip(chosen, rest[:n_obj], strict=True)]
+    dis = [Distractor(d.kind, d.size, *to_camera(b), d.color) for (d, _), b in zip(distractors, rest[n_obj:],
+                                                                                  strict=True)]
+    screen = max(float(c[2]) + r for c, r in cams[:n_obj]) + sc.screen_offset_mm
+    lights = [AreaLight([float(rng.uniform(-300, 300)), float(rng.uniform(-300, 300)),
+                         float(rng.uniform(500, 900))], float(rng.uniform(200, 500)), float(rng.uniform(1, 6)),
+                        (1.0 - rng.uniform(0, 0.2, 3)).tolist())
+              for _ in range(int(rng.integers(sc.area_lights[0], sc.area_lights[1] + 1)))]
+    table = Tabletop(R=R.tolist(), t=t.tolist(), half_mm=float(sc.table_half_mm),
+                     colors=[rng.uniform(0.05, 0.8, 3).tolist(), rng.uniform(0.05, 0.8, 3).tolist()],
+                     roughness=float(rng.uniform(0.2, 0.9)), texture_cells_per_m=float(rng.uniform(5, 60)),
+                     sun_elevation_deg=float(rng.uniform(*sc.sun_elevation_deg)),
+                     sun_azimuth_deg=float(rng.uniform(0, 360)), sky_strength=float(rng.uniform(*sc.sky_strength)),
+                     area_lights=lights)
+    return Scene(int(im_id), instances, dis, screen, background_seed=int(rng.integers(2 ** 31)), tabletop=table)

@@ -296,7 +296,7 @@ class BOPMatteDataset(torch.utils.data.Dataset):
         bbox = training_box(ins, cfg.bbox_type)
         center, side = dzi_crop(bbox, (W, H), cfg.pad_scale, rng if cfg.augment else None,
                                 cfg.dzi_scale, cfg.dzi_shift)
-        rgb, bg = self.input_image(fr, center, side, rng)
+        rgb, bg = self.input_image(fr, center, side, rng, screen=ins.rfa.get("scene", "screen") == "screen")
         t = map_targets(fr, self.models[ins.obj_id], center, side, n)
         coord = crop_pixel_to_image(n, center, side) / np.array([W, H])  # normalised image coordinates
         box_wh = np.array([max(bbox[2], 1.0), max(bbox[3], 1.0)])
@@ -314,15 +314,17 @@ class BOPMatteDataset(torch.utils.data.Dataset):
             "obj_index": torch.tensor(self.obj_ids.index(ins.obj_id)), "index": torch.tensor(i),
         }
 
-    def input_image(self, fr: dict, center, side: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    def input_image(self, fr: dict, center, side: float, rng, screen: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(sRGB crop N x N x 3, the linear background N x N x 3 drawn for it): with `augment`, a new background
-        through the GT matte (probability bg_replace), then GDRNPP's colour sequence (probability color_jitter).
-        The background is drawn either way: the compositing loss uses it."""
+        through the GT matte (probability bg_replace; only in screen images, where the RGB is the object in front
+        of a background the matte explains: a tabletop image keeps its table and clutter), then GDRNPP's colour
+        sequence (probability color_jitter). The background is drawn either way: the compositing loss uses it
+        (it composites the predicted and the GT matte over it, whatever the image)."""
         cfg, N = self.cfg, self.cfg.input_res
         M = crop_matrix(center, side, N)
         rgb = warp(fr["rgb"], M, N, nearest=False)
         bg = self.backgrounds.linear(N, N, rng)
-        if cfg.augment and rng.random() < cfg.bg_replace:
+        if cfg.augment and rng.random() < cfg.bg_replace and screen:
             alpha = warp_soft(fr["mask"], center, side, N)
             invalid = np.minimum(warp_soft(fr["mask"] & ~fr["valid"], center, side, N), alpha)
             rho = warp(fr["rho"], M, N, nearest=True, border=1.0)

@@ -102,3 +102,17 @@ def test_shared_validators_serve_the_dataset_config(tmp_path):
     data["scene"]["min_visible_fraction"] = float("nan")
     with pytest.raises(InputError, match="scene.min_visible_fraction: expected a finite number"):
         parse_config(data, tmp_path / "x.yaml")
+
+
+def test_tabletop_configs_and_their_camera_ranges(tmp_path):
+    for name in ("tod_tabletop", "trans32k6d_tabletop"):
+        c = load_config(CONFIGS / f"{name}.yaml")
+        assert c.scene.kind == "tabletop" and c.scene.objects_per_image[0] >= 2 and c.scene.distractors[1] >= 1
+    for key, value, msg in [("elevation_deg", [30, 100], r"elevation_deg: \[30.0, 100.0\] is outside"),
+                            ("drop_area_mm", 900, "reaches beyond the table"),
+                            ("kind", "garden", "expected one of")]:
+        data = _base()
+        data["scene"].update(kind="tabletop", table_half_mm=500)
+        data["scene"][key] = value
+        with pytest.raises(InputError, match=msg):
+            parse_config(data, tmp_path / "x.yaml")

@@ -157,3 +157,67 @@ def test_tabletop_image_masks_visibility_and_the_unoccluded_matte(tmp_path):
     render_calibration([view])
     matte = decode_folder(view.out_dir)
     assert (matte.mask ^ amodal_rear).sum() <= 2
+
+
+@pytest.fixture(scope="module")
+def tabletop_dataset(tmp_path_factory):
+    """`matting-render render` of a tiny tabletop config: 2 images of 2 glass objects and a distractor."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    repo = Path(__file__).resolve().parent.parent
+    tmp = tmp_path_factory.mktemp("tabletop")
+    data = yaml.safe_load((repo / "configs" / "demo.yaml").read_text())
+    data["splits"] = {"train_pbr": {"views": 2, "seed": 1}}
+    data["scene"] = {"kind": "tabletop", "distance_mm": [450, 550], "elevation_deg": [30, 50],
+                     "objects_per_image": [2, 2], "distractors": [1, 1], "min_visible_fraction": 0.3,
+                     "screen_offset_mm": 100, "drop_area_mm": 150}
+    data["render"].update(rgb_samples=4, rho_samples=8)
+    cfg = tmp / "tabletop.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    out = tmp / "ds"
+    r = subprocess.run([sys.executable, "-m", "matting_render.cli", "render", "--config", str(cfg), "--out",
+                        str(out)], capture_output=True, text=True, cwd=repo)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out
+
+
+@pytest.mark.blender
+def test_tabletop_dataset_ground_truth(tabletop_dataset):
+    """Every glass object in scene_gt; mask_visib inside mask; visib_fract = visible / all pixels exactly; the
+    table in the depth; scene_rfa marks the images tabletop (the loader then keeps their RGB)."""
+    import json
+
+    from matting_render import bop
+
+    inst = list(bop.instances(tabletop_dataset))
+    assert len(inst) == 4 and {i.im_id for i in inst} == {0, 1}
+    for i in inst:
+        mask, visib = bop.read_mask(i.path("mask")), bop.read_mask(i.path("mask_visib"))
+        assert visib.sum() > 0 and not (visib & ~mask).any()
+        assert i.info["px_count_visib"] == int(visib.sum())
+        assert np.isclose(i.info["visib_fract"], i.info["px_count_visib"] / i.info["px_count_all"])
+        assert i.rfa["scene"] == "tabletop"
+        matte = bop.read_matte(i)
+        assert (matte.mask ^ mask).sum() <= 0.02 * mask.sum() + 4    # the matte is the unoccluded object
+    assert (bop.read_depth_mm(inst[0]) > 0).mean() > 0.5        # the table fills most of the view
+    gt = json.loads((tabletop_dataset / "train_pbr" / "000000" / "scene_gt.json").read_text())
+    assert all(len(v) == 2 for v in gt.values())
+
+
+@pytest.mark.blender
+def test_the_loader_keeps_a_tabletop_images_rgb(tabletop_dataset):
+    """Background replacement through the matte (bg_replace 1) leaves tabletop crops as rendered."""
+    import torch
+
+    from reflow6d import data as D
+
+    kw = dict(input_res=64, color_jitter=0.0, dzi_scale=0, dzi_shift=0)
+    aug = D.BOPMatteDataset(tabletop_dataset, [1, 2], D.DataConfig(augment=True, bg_replace=1.0, **kw))
+    plain = D.BOPMatteDataset(tabletop_dataset, [1, 2], D.DataConfig(augment=False, **kw))
+    assert len(aug) == 4
+    for i in range(len(aug)):
+        assert torch.equal(aug[i]["img"], plain[i]["img"])
