@@ -148,13 +148,19 @@ def _identity():
     return Matrix.Identity(4)
 
 
-def pose_matrix(R, t_mm):
-    """OpenCV model-to-camera (R, t in mm) -> Blender object matrix_world (metres)."""
+def world_matrix(R, t_mm):
+    """Rotation and translation (mm) in Blender's world axes -> object matrix_world (metres)."""
     from mathutils import Matrix
     M = np.eye(4)
-    M[:3, :3] = CV_TO_BLENDER @ np.asarray(R, np.float64).reshape(3, 3)
-    M[:3, 3] = CV_TO_BLENDER @ (np.asarray(t_mm, np.float64).reshape(3) * MM)
+    M[:3, :3] = np.asarray(R, np.float64).reshape(3, 3)
+    M[:3, 3] = np.asarray(t_mm, np.float64).reshape(3) * MM
     return Matrix(M.tolist())
+
+
+def pose_matrix(R, t_mm):
+    """OpenCV model-to-camera (R, t in mm) -> Blender object matrix_world (metres)."""
+    return world_matrix(CV_TO_BLENDER @ np.asarray(R, np.float64).reshape(3, 3),
+                        CV_TO_BLENDER @ np.asarray(t_mm, np.float64).reshape(3))
 
 
 def mesh_object(scene, name: str, vertices_mm, faces, normals=None, collection=None):
@@ -372,11 +378,12 @@ class Screen:
         nt.links.new(surface, out.inputs["Surface"])
         self.obj.data.materials.append(mat)
         self.images: dict = {}
+        self._placed = None   # (K, code space, depth) of the last `place`
 
     def place(self, K, cs: CodeSpace, depth_mm: float):
         """Put the plane at camera depth `depth_mm`, spanning the code space's extent in image pixels."""
         key = (np.asarray(K, np.float64).tobytes(), cs, float(depth_mm))
-        if getattr(self, "_placed", None) == key:   # moving a mesh re-syncs it
+        if self._placed == key:   # moving a mesh re-syncs it
             self.cs = cs
             return
         self._placed = key

@@ -197,11 +197,8 @@ def area_light(scene, tab, i: int, L):
     x = np.cross([0.0, 0.0, 1.0], z)
     x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-9 else np.array([1.0, 0.0, 0.0])
     R_table = np.stack([x, np.cross(z, x), z], 1)
-    from mathutils import Matrix
-    M = np.eye(4)
-    M[:3, :3] = _table_to_blender(tab) @ R_table
-    M[:3, 3] = bc.CV_TO_BLENDER @ (np.asarray(tab.R) @ p + np.asarray(tab.t)) * bc.MM
-    o.matrix_world = Matrix(M.tolist())
+    R_ct = np.asarray(tab.R, np.float64)
+    o.matrix_world = bc.pose_matrix(R_ct @ R_table, R_ct @ p + np.asarray(tab.t))
     scene.collection.objects.link(o)
     return o
 

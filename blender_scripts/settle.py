@@ -20,19 +20,12 @@ import bcommon as bc  # noqa: E402
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
+from matting_render.geometry import rotation_angle_deg  # noqa: E402
 from matting_render.io import read_mesh  # noqa: E402
 
 FPS = 60
 TABLE_DEPTH_MM = 50.0
 STILL_MM, STILL_DEG, STILL_FRAMES = 0.01, 0.01, 10
-
-
-def world_matrix(R, t_mm):
-    from mathutils import Matrix
-    M = np.eye(4)
-    M[:3, :3] = np.asarray(R, np.float64).reshape(3, 3)
-    M[:3, 3] = np.asarray(t_mm, np.float64).reshape(3) * bc.MM
-    return Matrix(M.tolist())
 
 
 def add_rigid(scene, obj, kind: str):
@@ -65,14 +58,14 @@ def main(job):
     s = float(job["table_half_mm"])
     table = bc.link_object(scene, "table", bc.mesh_data("table", *box_arrays(s, s, TABLE_DEPTH_MM)))
     # Bullet's box is centred on the object's origin: the mesh is centred, the object lowered by half its depth
-    table.matrix_world = world_matrix(np.eye(3), [0.0, 0.0, -TABLE_DEPTH_MM / 2])
+    table.matrix_world = bc.world_matrix(np.eye(3), [0.0, 0.0, -TABLE_DEPTH_MM / 2])
     rb = add_rigid(scene, table, "PASSIVE")
     rb.collision_shape = "BOX"
     bodies = []
     for i, b in enumerate(job["bodies"]):
         tm = read_mesh(b["mesh_path"])
         obj = bc.link_object(scene, f"body_{i}", bc.mesh_data(f"body_{i}", tm.vertices, tm.faces))
-        obj.matrix_world = world_matrix(b["R"], b["t"])
+        obj.matrix_world = bc.world_matrix(b["R"], b["t"])
         rb = add_rigid(scene, obj, "ACTIVE")
         rb.collision_shape = "CONVEX_HULL"
         rb.mass = max(1e-3, float(abs(tm.volume)) * 2.5e-6)    # glass, 2.5 g/cm^3 (kg)
@@ -103,14 +96,8 @@ def box_arrays(hx, hy, depth):
 def max_motion(a, b):
     """Largest translation (mm) and rotation (deg) of any body between two pose lists."""
     dt = max(float(np.linalg.norm(tb - ta)) for (_, ta), (_, tb) in zip(a, b, strict=True))
-    dr = max(rotation_deg(Ra.T @ Rb) for (Ra, _), (Rb, _) in zip(a, b, strict=True))
+    dr = max(float(rotation_angle_deg(Ra, Rb)) for (Ra, _), (Rb, _) in zip(a, b, strict=True))
     return dt, dr
-
-
-def rotation_deg(R) -> float:
-    """Angle of R, atan2(sin, cos): arccos of the trace alone reads 0.03 deg for float32 identity matrices."""
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
-    return float(np.degrees(np.arctan2(np.linalg.norm(w), (np.trace(R) - 1) / 2)))
 
 
 def still(a, b) -> bool:

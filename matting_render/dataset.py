@@ -216,7 +216,7 @@ class Renderer:
                   "scene_camera": {"cam_K": [float(x) for x in np.ravel(cam.K)], "depth_scale": bop.DEPTH_SCALE}}
         write_json(part_path(self.out, task), record, indent=None)  # last: marks the image done
         shutil.rmtree(work, ignore_errors=True)
-        self.add_stage_s({"BOP files": time.perf_counter() - t0})   # includes the decode, subtracted in stage_table
+        self.add_stage_s({"BOP files": time.perf_counter() - t0})   # includes the decode, subtracted in stage_breakdown
         return record
 
     def write_instance(self, d: Path, im_id: int, k: int, inst, raw: dict, frames: Path, screen_depth: float,

@@ -47,7 +47,10 @@ def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def rotation_angle_deg(R_a, R_b) -> np.ndarray:
-    """Angle (degrees) of R_a^T R_b, any leading dims."""
+    """Angle (degrees) of R_a^T R_b, any leading dims: atan2 of its sine (the antisymmetric part) and cosine (the
+    trace). The arccos of the trace alone reads 0.03 deg between two float32 copies of one rotation."""
     R_a, R_b = np.asarray(R_a, np.float64), np.asarray(R_b, np.float64)
-    tr = np.trace(np.swapaxes(R_a, -1, -2) @ R_b, axis1=-2, axis2=-1)
-    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+    M = np.swapaxes(R_a, -1, -2) @ R_b
+    w = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1) / 2
+    cos = (np.trace(M, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arctan2(np.linalg.norm(w, axis=-1), cos))

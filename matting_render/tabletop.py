@@ -157,14 +157,12 @@ def sample_tabletop(cfg, models: dict, split_seed: int, im_id: int, work, thread
     for _ in range(DROP_TRIES):     # a body still rocking after 10 s (a ball on a handle): drop them again
         rest, info = settle(drop_poses(meshes, rng, sc.drop_area_mm), sc.table_half_mm, threads=threads,
                             work_dir=Path(work) / "settle")
-        on_table = all(np.abs(posed_vertices(b, m)[:, :2]).max() < sc.table_half_mm
-                       for b, (_, m) in zip(rest, meshes, strict=True))
-        if info["settled"] and on_table:
+        posed = [posed_vertices(b, m) for b, (_, m) in zip(rest, meshes, strict=True)]
+        if info["settled"] and all(np.abs(v[:, :2]).max() < sc.table_half_mm for v in posed):
             break
     else:
         raise InputError(cfg.path, f"scene: image {im_id}'s bodies did not come to rest on the table in "
                                    f"{DROP_TRIES} drops: widen table_half_mm or drop_area_mm")
-    posed = [posed_vertices(b, m) for b, (_, m) in zip(rest, meshes, strict=True)]
     spheres = [(v.mean(0), float(np.linalg.norm(v - v.mean(0), axis=1).max())) for v in posed]
     glass_pts = [v[:: max(1, len(v) // 800)] for v in posed[:n_obj]]
     target = np.mean([c for c, _ in spheres[:n_obj]], axis=0)

@@ -63,3 +63,13 @@ def test_site_round_trip_and_centre_case():
     o = g.project(K[0], t[0])
     s0 = g.site_encode(t[0], K[0], o, box[0], side[0], 64)
     assert np.abs(s0[:2]).max() < 1e-12 and np.isclose(s0[2], t[0, 2] * side[0] / 64)
+
+
+def test_rotation_angle_is_exact_near_zero_and_at_half_turns():
+    from matting_render.geometry import rotation_about, rotation_angle_deg
+
+    R = rotation_about([1.0, 2.0, 3.0], 0.7)
+    assert rotation_angle_deg(R, R.astype(np.float32)) < 1e-4        # the arccos of the trace read 0.03 deg
+    for deg in (1e-3, 37.0, 90.0, 179.0, 180.0):
+        assert np.isclose(rotation_angle_deg(R, R @ rotation_about([0, 1, 1], np.radians(deg))), deg, atol=1e-6)
+    assert rotation_angle_deg(np.stack([R, R]), np.stack([R, R.T])).shape == (2,)
