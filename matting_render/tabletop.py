@@ -28,10 +28,11 @@ class Body:
 
 
 def drop_poses(meshes: list, rng: np.random.Generator, area_half_mm: float, drop_mm: float = 20.0,
-               max_tries: int = 1000) -> list[Body]:
+               max_tries: int = 1000, where=None) -> list[Body]:
     """Poses above the table: centres within the square |x|, |y| <= area_half_mm with no two bounding spheres
     (about each mesh's centroid) overlapping in x, y, and every body's lowest point `drop_mm` above the table.
-    `meshes`: [(mesh_path, trimesh.Trimesh)]. An area too small for the bodies is an InputError."""
+    `meshes`: [(mesh_path, trimesh.Trimesh)]. An area too small for the bodies is an InputError naming `where`
+    (a config: then its key) or the mesh that did not fit."""
     bodies, placed = [], []
     for path, mesh in meshes:
         V = np.asarray(mesh.vertices, np.float64)
@@ -42,8 +43,8 @@ def drop_poses(meshes: list, rng: np.random.Generator, area_half_mm: float, drop
             if all(np.linalg.norm(xy - q) > r + rq for q, rq in placed):
                 break
         else:
-            raise InputError(path, f"{len(meshes)} bodies do not fit apart on a {2 * area_half_mm:.0f} mm square "
-                                   "drop area")
+            raise InputError(where or path, ("scene.drop_area_mm: " if where else "") +
+                             f"{len(meshes)} bodies do not fit apart on a {2 * area_half_mm:.0f} mm square drop area")
         R = random_rotations(1, rng)[0]
         lowest = float(((V - c) @ R.T)[:, 2].min())
         t = np.array([xy[0], xy[1], drop_mm - lowest]) - R @ c
@@ -76,9 +77,9 @@ def check_camera_ranges(where: str, distance_mm, elevation_deg, roll_deg) -> Non
                                      ("elevation_deg", elevation_deg, -90.0, 90.0),
                                      ("roll_deg", roll_deg, -180.0, 180.0)):
         if not lo <= hi:
-            raise InputError(where, f"camera {key}: min {lo} > max {hi}")
+            raise InputError(where, f"scene.{key}: min {lo} > max {hi}")
         if lo < low or hi > high:
-            raise InputError(where, f"camera {key}: [{lo}, {hi}] is outside [{low}, {high}]")
+            raise InputError(where, f"scene.{key}: [{lo}, {hi}] is outside [{low}, {high}]")
 
 
 def camera_on_shell(target, distance_mm: float, azimuth_deg: float, elevation_deg: float,
@@ -155,7 +156,7 @@ def sample_tabletop(cfg, models: dict, split_seed: int, im_id: int, work, thread
         distractors.append((d, str(path)))
     meshes = [(str(models[i][0]), models[i][1]) for i in chosen] + [(p, distractor_mesh(d)) for d, p in distractors]
     for _ in range(DROP_TRIES):     # a body still rocking after 10 s (a ball on a handle): drop them again
-        rest, info = settle(drop_poses(meshes, rng, sc.drop_area_mm), sc.table_half_mm, threads=threads,
+        rest, info = settle(drop_poses(meshes, rng, sc.drop_area_mm, where=cfg.path), sc.table_half_mm, threads=threads,
                             work_dir=Path(work) / "settle")
         posed = [posed_vertices(b, m) for b, (_, m) in zip(rest, meshes, strict=True)]
         if info["settled"] and all(np.abs(v[:, :2]).max() < sc.table_half_mm for v in posed):
