@@ -68,16 +68,22 @@ def reset_scene():
     return scene
 
 
+# OpenImageDenoise settings per quality: (prefilter of the albedo/normal guides, the network's quality)
+DENOISE_QUALITY = {"high": ("ACCURATE", "HIGH"), "balanced": ("ACCURATE", "BALANCED"), "fast": ("FAST", "FAST")}
+
+
 def setup_cycles(scene, samples: int = 1, threads: int = 0, denoise: bool = False, exact_pixels: bool = True,
-                 max_bounces: int = 32, seed: int = 0, russian_roulette: bool = False):
+                 max_bounces: int = 32, seed: int = 0, russian_roulette: bool = False, denoise_quality: str = "high"):
     """Cycles on CPU. exact_pixels: every sample of a pixel is the ray through its centre (point sampling).
-    russian_roulette: let Cycles end dim paths early (faster, noisier; for RGB images, not ground truth)."""
+    russian_roulette: let Cycles end dim paths early (faster, noisier; for RGB images, not ground truth).
+    denoise_quality: see DENOISE_QUALITY (fast: 1280x720 in ~0.1 s on 2 cores, high: ~6 s)."""
     scene.render.engine = "CYCLES"
     c = scene.cycles
     c.device = "CPU"
     c.samples = samples
     c.use_adaptive_sampling = False
     c.use_denoising = denoise
+    c.denoising_prefilter, c.denoising_quality = DENOISE_QUALITY[denoise_quality]
     c.seed = seed
     if exact_pixels:
         # Cycles ignores the width of a BOX filter (samples spread over the whole pixel beyond the first);

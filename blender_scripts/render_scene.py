@@ -29,19 +29,20 @@ import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
 from matting_render.graycode import CodeSpace  # noqa: E402
-from matting_render.normals import read_shading_mesh  # noqa: E402
+from matting_render.normals import read_shading_mesh, shading_mesh  # noqa: E402
 from matting_render.render import SceneImage, from_dict  # noqa: E402
 from matting_render.scene import distractor_mesh  # noqa: E402
 
 DISTRACTOR_INDEX = 1000
 
 
-def diffuse_material(name, color):
+def pbr_material(name, color, roughness: float = 0.6, metallic: float = 0.0):
     mat = bpy.data.materials.new(name)
     bc.enable_nodes(mat)
     bsdf = mat.node_tree.nodes.get("Principled BSDF")
     bsdf.inputs["Base Color"].default_value = (*color, 1.0)
-    bsdf.inputs["Roughness"].default_value = 0.6
+    bsdf.inputs["Roughness"].default_value = roughness
+    bsdf.inputs["Metallic"].default_value = metallic
     return mat
 
 
@@ -134,9 +135,37 @@ def show_tabletop(scene, img: SceneImage, cache):
     table.matrix_world = bc.pose_matrix(tab.R, tab.t)
     table.pass_index = TABLE_INDEX
     bc.set_material(table, table_material(tab))
+    walls = add_walls(scene, tab) if tab.walls else []
     set_sky(scene, tab)
     lights = [area_light(scene, tab, i, L) for i, L in enumerate(tab.area_lights)]
-    return [table] + lights
+    return [table] + walls + lights
+
+
+def add_walls(scene, tab):
+    """Walls along the table's edges, as high as the table is half wide, facing its centre: only those the camera
+    stands inside of (a wall between the camera and the table would hide it)."""
+    h = tab.half_mm
+    R, t = np.asarray(tab.R, np.float64), np.asarray(tab.t, np.float64)
+    eye = -R.T @ t                                    # the camera in the table frame
+    walls = []
+    mat = pbr_material("wall", tab.wall_color, 0.8)
+    for axis in (0, 1):
+        for sign in (-1.0, 1.0):
+            if sign * eye[axis] >= h:
+                continue
+            a, b = np.eye(3)[1 - axis] * h, np.array([0.0, 0.0, h])   # half its width, its height
+            c = np.eye(3)[axis] * sign * h                                # the middle of its foot
+            V = np.array([c - a, c + a, c + a + b, c - a + b])
+            F = np.array([[0, 1, 2], [0, 2, 3]])
+            n = np.cross(V[1] - V[0], V[2] - V[0])
+            if np.dot(n, -c) < 0:                     # face the table's centre
+                F = F[:, ::-1]
+            wall = bc.mesh_object(scene, f"wall_{len(walls)}", V, F)
+            wall.matrix_world = bc.pose_matrix(tab.R, tab.t)
+            wall.pass_index = TABLE_INDEX
+            bc.set_material(wall, mat)
+            walls.append(wall)
+    return walls
 
 
 def table_material(tab):
@@ -146,9 +175,20 @@ def table_material(tab):
     nt = mat.node_tree
     bsdf = nt.nodes.get("Principled BSDF")
     bsdf.inputs["Roughness"].default_value = tab.roughness
+    coord = nt.nodes.new("ShaderNodeTexCoord")
+    if tab.texture:        # the photo, every texture_tile_mm (mirrored), turned about the table's up
+        mapping = nt.nodes.new("ShaderNodeMapping")
+        mapping.inputs["Scale"].default_value = (1.0 / (tab.texture_tile_mm * bc.MM),) * 3
+        mapping.inputs["Rotation"].default_value = (0.0, 0.0, np.radians(tab.texture_rotation_deg))
+        image = nt.nodes.new("ShaderNodeTexImage")
+        image.image = bpy.data.images.load(tab.texture, check_existing=True)
+        image.extension = "MIRROR"      # a photo repeated by mirroring has no seams
+        nt.links.new(coord.outputs["Object"], mapping.inputs["Vector"])
+        nt.links.new(mapping.outputs["Vector"], image.inputs["Vector"])
+        nt.links.new(image.outputs["Color"], bsdf.inputs["Base Color"])
+        return mat
     noise = nt.nodes.new("ShaderNodeTexNoise")
     noise.inputs["Scale"].default_value = tab.texture_cells_per_m
-    coord = nt.nodes.new("ShaderNodeTexCoord")
     nt.links.new(coord.outputs["Object"], noise.inputs["Vector"])
     ramp = nt.nodes.new("ShaderNodeValToRGB")
     for el, c in zip(ramp.color_ramp.elements, tab.colors, strict=True):
@@ -164,25 +204,35 @@ def _table_to_blender(tab) -> np.ndarray:
 
 
 def set_sky(scene, tab):
-    """Cycles' physical sky (multiple scattering) whose zenith is the table's up."""
+    """The environment in the table's frame (its up the zenith): the HDRI turned by hdri_rotation_deg about the
+    up, else Cycles' physical sky (multiple scattering)."""
+    from mathutils import Matrix
+
     nt = scene.world.node_tree
-    for n in [n for n in nt.nodes if n.bl_idname in ("ShaderNodeTexSky", "ShaderNodeMapping",
-                                                     "ShaderNodeTexCoord")]:
+    for n in [n for n in nt.nodes if n.bl_idname in ("ShaderNodeTexSky", "ShaderNodeTexEnvironment",
+                                                     "ShaderNodeMapping", "ShaderNodeTexCoord")]:
         nt.nodes.remove(n)
-    sky = nt.nodes.new("ShaderNodeTexSky")
-    sky.sky_type = "MULTIPLE_SCATTERING"
-    sky.sun_elevation = np.radians(tab.sun_elevation_deg)
-    sky.sun_rotation = np.radians(tab.sun_azimuth_deg)
+    if tab.hdri:
+        env = nt.nodes.new("ShaderNodeTexEnvironment")
+        env.image = bpy.data.images.load(tab.hdri, check_existing=True)
+        a = np.radians(tab.hdri_rotation_deg)
+        spin = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        to_env, strength = spin.T @ _table_to_blender(tab).T, tab.hdri_strength
+    else:
+        env = nt.nodes.new("ShaderNodeTexSky")
+        env.sky_type = "MULTIPLE_SCATTERING"
+        env.sun_elevation = np.radians(tab.sun_elevation_deg)
+        env.sun_rotation = np.radians(tab.sun_azimuth_deg)
+        to_env, strength = _table_to_blender(tab).T, tab.sky_strength
     coord = nt.nodes.new("ShaderNodeTexCoord")
     mapping = nt.nodes.new("ShaderNodeMapping")
     mapping.vector_type = "VECTOR"
-    from mathutils import Matrix
-    mapping.inputs["Rotation"].default_value = Matrix(_table_to_blender(tab).T.tolist()).to_euler("XYZ")
+    mapping.inputs["Rotation"].default_value = Matrix(to_env.tolist()).to_euler("XYZ")
     nt.links.new(coord.outputs["Generated"], mapping.inputs[0])      # Vector
-    nt.links.new(mapping.outputs[0], sky.inputs[0])
+    nt.links.new(mapping.outputs[0], env.inputs[0])
     bg = nt.nodes["Background"]
-    nt.links.new(sky.outputs["Color"], bg.inputs["Color"])
-    bg.inputs["Strength"].default_value = float(tab.sky_strength)
+    nt.links.new(env.outputs["Color"], bg.inputs["Color"])
+    bg.inputs["Strength"].default_value = float(strength)
 
 
 def area_light(scene, tab, i: int, L):
@@ -220,9 +270,13 @@ def add_bodies(scene, img: SceneImage, cache):
         boxes.append(project_box(img.K, inst.R, inst.t, tm.vertices))
     for j, d in enumerate(img.distractors):
         tm = distractor_mesh(d)
-        obj = bc.mesh_object(scene, f"distractor_{j}", tm.vertices, tm.faces)
-        obj.data.shade_flat()
-        bc.set_material(obj, diffuse_material(f"diffuse_{j}", d.color))
+        if d.kind == "mesh":     # smooth within 30 deg creases, as the glass (matting_render.normals)
+            sm = shading_mesh(tm.vertices, tm.faces)
+            obj = bc.mesh_object(scene, f"distractor_{j}", sm.vertices, sm.faces, sm.normals)
+        else:
+            obj = bc.mesh_object(scene, f"distractor_{j}", tm.vertices, tm.faces)
+            obj.data.shade_flat()
+        bc.set_material(obj, pbr_material(f"distractor_{j}", d.color, d.roughness, d.metallic))
         obj.matrix_world = bc.pose_matrix(d.R, d.t)
         obj.pass_index = DISTRACTOR_INDEX + j
         bodies.append(obj)
@@ -257,7 +311,11 @@ def render_data(scene, img: SceneImage, bodies, boxes, roi, out: Path, threads, 
 def render_rgb(scene, img: SceneImage, roi, out: Path, threads) -> np.ndarray:
     """Many samples, a smooth pixel filter, denoised; the ROI pasted into the background image."""
     bc.setup_cycles(scene, samples=img.rgb_samples, threads=threads, exact_pixels=False, denoise=img.denoise,
-                    max_bounces=img.max_bounces, seed=img.seed, russian_roulette=True)
+                    max_bounces=img.max_bounces, seed=img.seed, russian_roulette=True,
+                    denoise_quality=img.denoise_quality)
+    # The light tree pays off for many lights and emissive meshes (the screen); a table's few area lights and
+    # sky render 30 % faster without it
+    scene.cycles.use_light_tree = img.tabletop is None
     bc.enable_passes(scene)
     bc.set_border(scene, roi, img.width, img.height)
     passes = bc.render_exr(scene, out / "rgb.exr")

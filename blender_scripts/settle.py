@@ -1,12 +1,13 @@
-"""Rigid-body drop inside Blender (run by matting_render.tabletop.settle): bodies fall onto a table and settle.
+"""Rigid-body drops inside Blender (run by matting_render.tabletop.settle_many): bodies fall onto a table and
+settle, one independent world after another in one process (a Blender start per chunk of images, not per image).
 
-Job: {"bodies": [{"mesh_path", "R", "t"}, ...], "table_half_mm": S, "frames": N, "threads": T}: R, t place each
-model in the table frame (mm; z up, the table top is the plane z = 0, centred at the origin, 2S wide). Bullet
-(Blender's rigid-body world): the table a passive box, each body an active convex hull (so the hulls, which
-contain the meshes, never interpenetrate), friction 0.8, no bounce. Frames are stepped in order until every body
-has moved under 0.01 mm and 0.01 deg over 10 frames, or N frames have passed.
-Result: {"bodies": [{"R", "t"}], "frames": frames run, "settled": bool, "moved_mm": last 10 frames' largest
-translation}.
+Job: {"worlds": [{"bodies": [{"mesh_path", "R", "t"}, ...]}, ...], "table_half_mm": S, "frames": N, "threads": T}:
+R, t place each model in the table frame (mm; z up, the table top is the plane z = 0, centred at the origin, 2S
+wide). Bullet (Blender's rigid-body world): the table a passive box, each body an active convex hull (so the hulls,
+which contain the meshes, never interpenetrate), friction 0.8, no bounce. Frames are stepped in order until every
+body has moved under STILL_MM and STILL_DEG over STILL_FRAMES frames, or N frames have passed.
+Result: {"worlds": [{"bodies": [{"R", "t"}], "frames": frames run, "settled": bool, "moved_mm": last frames'
+largest translation}, ...]}.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from matting_render.io import read_mesh  # noqa: E402
 
 FPS = 60
 TABLE_DEPTH_MM = 50.0
-STILL_MM, STILL_DEG, STILL_FRAMES = 0.01, 0.01, 10
+STILL_MM, STILL_DEG, STILL_FRAMES = 0.1, 0.1, 20
 
 
 def add_rigid(scene, obj, kind: str):
@@ -47,22 +48,25 @@ def pose_of(obj):
 
 
 def main(job):
+    worlds = job["worlds"]
+    return {"worlds": [settle_world(w["bodies"], float(job["table_half_mm"]), int(job["frames"])) for w in worlds]}
+
+
+def settle_world(bodies_job: list, s: float, frames: int) -> dict:
     scene = bc.reset_scene()
     scene.render.fps = FPS
     bpy.ops.rigidbody.world_add()
     world = scene.rigidbody_world
-    world.substeps_per_frame = 20
+    world.substeps_per_frame = 10
     world.solver_iterations = 30
-    frames = int(job["frames"])
     world.point_cache.frame_start, world.point_cache.frame_end = 1, frames
-    s = float(job["table_half_mm"])
     table = bc.link_object(scene, "table", bc.mesh_data("table", *box_arrays(s, s, TABLE_DEPTH_MM)))
     # Bullet's box is centred on the object's origin: the mesh is centred, the object lowered by half its depth
     table.matrix_world = bc.world_matrix(np.eye(3), [0.0, 0.0, -TABLE_DEPTH_MM / 2])
     rb = add_rigid(scene, table, "PASSIVE")
     rb.collision_shape = "BOX"
     bodies = []
-    for i, b in enumerate(job["bodies"]):
+    for i, b in enumerate(bodies_job):
         tm = read_mesh(b["mesh_path"])
         obj = bc.link_object(scene, f"body_{i}", bc.mesh_data(f"body_{i}", tm.vertices, tm.faces))
         obj.matrix_world = bc.world_matrix(b["R"], b["t"])

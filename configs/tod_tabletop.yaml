@@ -23,8 +23,9 @@ scene:
   screen_offset_mm: 150          # each matte's screen: this far behind the farthest glass object
 render:
   ior: 1.5
-  rgb_samples: 32
+  rgb_samples: 8                 # whole-frame glass scenes: 8 samples and the fast denoiser (docs/SCENES.md)
   denoise: true
+  denoise_quality: fast
   rho_samples: 16
   code_subpixel: 4
   code_margin: 64

@@ -21,8 +21,9 @@ scene:
   screen_offset_mm: 150
 render:
   ior: 1.5
-  rgb_samples: 32
+  rgb_samples: 8                 # whole-frame glass scenes: 8 samples and the fast denoiser (docs/SCENES.md)
   denoise: true
+  denoise_quality: fast
   rho_samples: 16
   code_subpixel: 4
   code_margin: 64

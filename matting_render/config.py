@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError
-from .validation import boolean, check_keys, choice, err, number, number_range, read_yaml, section
+from .validation import boolean, check_keys, choice, err, number, number_range, read_yaml, section, string
 
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 ROTATIONS = ("uniform", "upright")
@@ -69,6 +69,11 @@ class SceneConfig:
     sky_strength: tuple[float, float] = (0.01, 0.04)    # tabletop: Cycles' physical sky (its sun is bright)
     sun_elevation_deg: tuple[float, float] = (15.0, 75.0)
     area_lights: tuple[int, int] = (1, 2)
+    walls: bool = False                                 # tabletop: one-sided walls along the table's edges
+    table_textures_dir: str | None = None               # tabletop: photos for the table top (else procedural)
+    distractors_dir: str | None = None                  # tabletop: distractor meshes (mm; else boxes, cylinders)
+    hdri_dir: str | None = None                         # tabletop: environment maps (.hdr/.exr; else the sky)
+    hdri_strength: tuple[float, float] = (0.5, 1.5)
 
 
 @dataclass(frozen=True)
@@ -78,6 +83,7 @@ class RenderConfig:
     backgrounds_dir: str | None = None        # photos (jpg/png) when backgrounds == dir
     rgb_samples: int = 64
     denoise: bool = True
+    denoise_quality: str | None = None        # OpenImageDenoise: high (None) | balanced | fast
     rho_samples: int = 16                     # with the split estimator: the sampled reflections only
     rho_noise_threshold: float = 0.003        # Cycles adaptive sampling of rho (0: rho_samples in every pixel)
     stack_frames: bool = True                 # code/white/black frames in one render (False: one render each)
@@ -207,7 +213,16 @@ def _parse_scene(P: Path, data) -> SceneConfig:
         "roll_deg": lambda w, v: number_range(P, w, v, float, -180.0),
         "sky_strength": lambda w, v: number_range(P, w, v, float, 0.0),
         "sun_elevation_deg": lambda w, v: number_range(P, w, v, float, 0.0),
-        "area_lights": lambda w, v: number_range(P, w, v, int, 0)})
+        "area_lights": lambda w, v: number_range(P, w, v, int, 0),
+        "walls": lambda w, v: boolean(P, w, v),
+        **{key: lambda w, v: None if v is None else string(P, w, v, nonempty=True) for key in ASSET_FOLDERS},
+        "hdri_strength": lambda w, v: number_range(P, w, v, float, 0.0)})
+    for key, suffixes in ASSET_FOLDERS.items():   # folders resolved against the config's, each with a usable file
+        if getattr(scene, key) is not None:
+            d = _existing_dir(P, getattr(scene, key), f"scene.{key} is not a folder")
+            if not asset_files(d, suffixes):
+                raise InputError(d, f"scene.{key}: no {'/'.join(suffixes)} files in the folder")
+            scene = dataclasses.replace(scene, **{key: str(d)})
     if scene.kind == "tabletop":
         from .tabletop import check_camera_ranges
         check_camera_ranges(P, scene.distance_mm, scene.elevation_deg, scene.roll_deg)
@@ -228,6 +243,7 @@ def _parse_render(P: Path, data) -> RenderConfig:
         "backgrounds": lambda w, v: choice(P, w, v, ("procedural", "dir")),
         "rgb_samples": lambda w, v: number(P, w, v, int, 1),
         "denoise": lambda w, v: boolean(P, w, v),
+        "denoise_quality": lambda w, v: None if v is None else choice(P, w, v, ("high", "balanced", "fast")),
         "rho_samples": lambda w, v: number(P, w, v, int, 1),
         "rho_noise_threshold": lambda w, v: number(P, w, v, float, 0.0, 1.0),
         "stack_frames": lambda w, v: boolean(P, w, v),
@@ -246,6 +262,14 @@ def _parse_render(P: Path, data) -> RenderConfig:
 
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+HDRI_SUFFIXES = (".hdr", ".exr")
+ASSET_FOLDERS = {"table_textures_dir": IMAGE_SUFFIXES, "distractors_dir": MESH_SUFFIXES, "hdri_dir": HDRI_SUFFIXES}
+
+
+def asset_files(folder, suffixes) -> list[str]:
+    """The files below `folder` with one of `suffixes`, sorted (the order the samplers index)."""
+    return sorted(str(p) for p in Path(folder).rglob("*") if p.is_file() and p.suffix.lower() in suffixes)
 
 
 def _named_model(o: ObjectConfig, models_dir: str | None) -> str | None:

@@ -117,16 +117,22 @@ class Renderer:
         self.geoms = {m.obj_id: sc.model_geom(m.mesh) for m in models}
         self.backgrounds = BackgroundSource(cfg.render.backgrounds_dir if cfg.render.backgrounds == "dir" else None)
 
-    def sample(self, task: Task, work: Path):
-        """The task's scene; a tabletop scene is settled by physics here."""
+    def sample(self, tasks: list[Task], work: dict) -> dict:
+        """The tasks' scenes {task: scene.Scene}; tabletop scenes are settled by physics here, a chunk's drops in one
+        Blender process. `work`: {task: its scratch folder}."""
         from . import scene as sc
-        from .tabletop import sample_tabletop
+        from .tabletop import sample_tabletops
 
-        seed = self.cfg.splits[task.split].seed
         if self.cfg.scene.kind == "screen":
-            return sc.sample_scene(self.cfg, self.geoms, seed, task.im_id)
+            return {t: sc.sample_scene(self.cfg, self.geoms, self.cfg.splits[t.split].seed, t.im_id) for t in tasks}
         models = {i: (self.mesh_path(i), m.mesh) for i, m in self.models.items()}
-        return sample_tabletop(self.cfg, models, seed, task.im_id, work, threads=self.threads)
+        scenes = {}
+        for split in dict.fromkeys(t.split for t in tasks):
+            group = [t for t in tasks if t.split == split]
+            found = sample_tabletops(self.cfg, models, self.cfg.splits[split].seed,
+                                     [(t.im_id, work[t]) for t in group], threads=self.threads)
+            scenes.update(zip(group, found, strict=True))
+        return scenes
 
     def mesh_path(self, obj_id: int) -> str:
         return str(bop.model_path(self.out, obj_id))
@@ -149,7 +155,7 @@ class Renderer:
                                   crease_deg=cfg.render.crease_deg)
                      for i in s.instances],
             rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise, seed=s.background_seed % 65536,
-            tabletop=s.tabletop)
+            denoise_quality=cfg.render.denoise_quality or "high", tabletop=s.tabletop)
         views = [MatteView(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, K=cam.K, width=cam.width,
                            height=cam.height, out_dir=str(work / f"matte_{k}"), screen_depth=s.screen_depth,
                            ior=self.models[i.obj_id].ior, subpixel=cfg.render.code_subpixel,
@@ -164,11 +170,14 @@ class Renderer:
         from .render import render_chunk
 
         work = {t: work_dir(self.out, t) for t in tasks}
-        scenes, images, views = {}, [], []
+        images, views = [], []
         for t in tasks:
             shutil.rmtree(work[t], ignore_errors=True)
             work[t].mkdir(parents=True)
-            scenes[t] = self.sample(t, work[t])
+        t0 = time.perf_counter()
+        scenes = self.sample(tasks, work)
+        self.add_stage_s({"scene sampling": time.perf_counter() - t0})
+        for t in tasks:
             image, image_views = self.jobs(scenes[t], work[t])
             images.append(image)
             views += image_views
@@ -240,7 +249,7 @@ class Renderer:
         info = gt_info(mask, visib, idx > 0, *amodal_extent(mask, K, inst.R, inst.t, m.mesh))
         rfa = rfa_entry(inst.obj_id, screen_depth, m.ior, man, matte, cfg.render.rho_samples, blender,
                         rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise,
-                        crease_deg=cfg.render.crease_deg)
+                        denoise_quality=cfg.render.denoise_quality or "high", crease_deg=cfg.render.crease_deg)
         if cfg.scene.kind == "tabletop":    # the RGB is not the matte over a screen image (reflow6d.data)
             rfa["scene"] = "tabletop"
         return gt, info, rfa

@@ -111,6 +111,14 @@ class Tabletop:
     sun_azimuth_deg: float
     sky_strength: float
     area_lights: list[AreaLight] = field(default_factory=list)
+    texture: str = ""                 # a photo for the table top instead of the procedural texture
+    texture_tile_mm: float = 500.0    # the photo's side on the table (repeated by mirroring)
+    texture_rotation_deg: float = 0.0
+    walls: bool = False               # one-sided walls along the table's edges (see-through from outside)
+    wall_color: list = field(default_factory=lambda: [0.6, 0.6, 0.6])
+    hdri: str = ""                    # an environment map instead of the sky
+    hdri_rotation_deg: float = 0.0    # about the table's up
+    hdri_strength: float = 1.0
 
 
 @dataclass
@@ -134,6 +142,7 @@ class SceneImage:
     margin: int = 0       # code-space margin (px) the screen extends beyond the image
     seed: int = 0         # Cycles seed of the RGB render
     max_bounces: int = 16
+    denoise_quality: str = "high"     # OpenImageDenoise: high | balanced | fast
     tabletop: Tabletop | None = None   # set: bodies on a table under a sky, no screen (background unused)
 
 

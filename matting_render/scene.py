@@ -28,17 +28,28 @@ class Instance:
 
 @dataclass
 class Distractor:
-    kind: str         # box | cylinder
-    size: list        # mm (x, y, z extents)
+    kind: str         # box | cylinder | mesh
+    size: list        # mm (x, y, z extents; a mesh's: its box's after scaling)
     R: list
     t: list
     color: list       # linear RGB
+    roughness: float = 0.6
+    metallic: float = 0.0
+    mesh_path: str = ""   # kind mesh: the file, centred on its box and scaled by `scale`
+    scale: float = 1.0
 
 
 def distractor_mesh(d: Distractor):
-    """The distractor's mesh (mm, centred at its origin): a box of its size, or a cylinder (48 sections)."""
+    """The distractor's mesh (mm, centred at its origin): a box of its size, a cylinder (48 sections), or its mesh
+    file centred on its bounding box and scaled."""
     import trimesh
     sx, _, sz = d.size
+    if d.kind == "mesh":
+        from .io import read_mesh
+        m = read_mesh(d.mesh_path)
+        m.apply_translation(-m.bounds.mean(0))
+        m.apply_scale(d.scale)
+        return m
     if d.kind == "box":
         return trimesh.creation.box(extents=list(d.size))
     return trimesh.creation.cylinder(radius=sx / 2, height=sz, sections=48)

@@ -10,10 +10,12 @@ target point projects into the image.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
+from .config import HDRI_SUFFIXES, IMAGE_SUFFIXES, MESH_SUFFIXES, asset_files
 from .errors import InputError
 from .geometry import project_posed, random_rotations
 
@@ -56,14 +58,24 @@ def drop_poses(meshes: list, rng: np.random.Generator, area_half_mm: float, drop
 def settle(bodies: list[Body], table_half_mm: float, frames: int = 600, threads: int = 0,
            work_dir=None) -> tuple[list[Body], dict]:
     """Drop `bodies` onto the table; (their resting poses, {"frames", "settled", "moved_mm"})."""
+    return settle_many([bodies], table_half_mm, frames, threads, work_dir)[0]
+
+
+def settle_many(worlds: list[list[Body]], table_half_mm: float, frames: int = 600, threads: int = 0,
+                work_dir=None) -> list[tuple[list[Body], dict]]:
+    """`settle` for several independent drops in one Blender process (blender_scripts/settle.py)."""
     from .render import run_blender_script
 
-    job = {"bodies": [{"mesh_path": b.mesh_path, "R": [list(r) for r in b.R], "t": list(b.t)} for b in bodies],
+    job = {"worlds": [{"bodies": [{"mesh_path": b.mesh_path, "R": [list(r) for r in b.R], "t": list(b.t)}
+                                  for b in bodies]} for bodies in worlds],
            "table_half_mm": float(table_half_mm), "frames": int(frames)}
     res = run_blender_script("settle.py", job, threads=threads, work_dir=work_dir)
-    out = [Body(b.mesh_path, tuple(map(tuple, r["R"])), tuple(r["t"])) for b, r in zip(bodies, res["bodies"],
-                                                                                        strict=True)]
-    return out, {k: res[k] for k in ("frames", "settled", "moved_mm")}
+    out = []
+    for bodies, w in zip(worlds, res["worlds"], strict=True):
+        rest = [Body(b.mesh_path, tuple(map(tuple, r["R"])), tuple(r["t"])) for b, r in zip(bodies, w["bodies"],
+                                                                                            strict=True)]
+        out.append((rest, {k: w[k] for k in ("frames", "settled", "moved_mm")}))
+    return out
 
 
 def posed_vertices(body: Body, mesh) -> np.ndarray:
@@ -125,45 +137,121 @@ def sample_camera(rng: np.random.Generator, K, width: int, height: int, target, 
 
 # ------------------------------------------------------------------------------------------ whole scenes
 DROP_TRIES = 5
+
+
+@dataclass
+class _Drop:
+    """One image's bodies between drawing them and their camera: its generator carries on after the physics."""
+
+    im_id: int
+    rng: np.random.Generator
+    chosen: list          # glass obj_ids
+    distractors: list     # [(scene.Distractor, its mesh file)]
+    meshes: list          # [(mesh file, trimesh)], glass first
+    rest: list | None = None
+
+
 def sample_tabletop(cfg, models: dict, split_seed: int, im_id: int, work, threads: int = 0):
-    """The tabletop scene of image `im_id` (docs/SCENES.md): glass objects (objects_per_image, drawn from
-    `models`) and distractors dropped and settled on the table, a camera on the shell
-    around the glass objects' centre that keeps every one at least min_visible_fraction visible (bounding-sphere
-    occlusion, as the screen scenes), the table's look, the sky and area lights. `models`: {obj_id: (mesh file,
-    trimesh in mm)}. Returns the scene.Scene in camera coordinates with its render.Tabletop. Distractor meshes
-    for the physics go to `work`."""
+    """The tabletop scene of image `im_id` (see `sample_tabletops`)."""
+    return sample_tabletops(cfg, models, split_seed, [(im_id, work)], threads)[0]
+
+
+def sample_tabletops(cfg, models: dict, split_seed: int, images: list, threads: int = 0) -> list:
+    """The tabletop scenes of `images` [(im_id, work folder)] (docs/SCENES.md): glass objects (objects_per_image,
+    drawn from `models`) and distractors dropped and settled on the table (all images' drops in one Blender
+    process), a camera on the shell around the glass objects' centre that keeps every one at least
+    min_visible_fraction visible (bounding-sphere occlusion, as the screen scenes), the table's look, the sky and
+    area lights. Each image has its own generator (split seed, im_id): the scenes do not depend on how images are
+    batched. `models`: {obj_id: (mesh file, trimesh in mm)}. Returns scene.Scene objects in camera coordinates
+    with their render.Tabletop. Distractor meshes for the physics go to each image's work folder."""
     from pathlib import Path
 
-    from .render import AreaLight, Tabletop
-    from .scene import Distractor, Instance, Scene, distractor_mesh, visible_fraction
+    drops = [_draw_bodies(cfg, models, split_seed, im_id, Path(work)) for im_id, work in images]
+    pending = drops
+    for _ in range(DROP_TRIES):     # a body still rocking after 10 s (a ball on a handle): drop them again
+        worlds = [drop_poses(d.meshes, d.rng, cfg.scene.drop_area_mm, where=cfg.path) for d in pending]
+        results = settle_many(worlds, cfg.scene.table_half_mm, threads=threads,
+                              work_dir=Path(images[0][1]) / "settle")
+        for d, (rest, info) in zip(pending, results, strict=True):
+            posed = [posed_vertices(b, m) for b, (_, m) in zip(rest, d.meshes, strict=True)]
+            if info["settled"] and all(np.abs(v[:, :2]).max() < cfg.scene.table_half_mm for v in posed):
+                d.rest = rest
+        pending = [d for d in pending if d.rest is None]
+        if not pending:
+            break
+    else:
+        raise InputError(cfg.path, f"scene: image {pending[0].im_id}'s bodies did not come to rest on the table "
+                                   f"in {DROP_TRIES} drops: widen table_half_mm or drop_area_mm")
+    return [_place_camera(cfg, d) for d in drops]
 
-    sc, cam = cfg.scene, cfg.camera
+
+def _draw_bodies(cfg, models: dict, split_seed: int, im_id: int, work) -> _Drop:
+    """The image's glass objects and distractors (their meshes written to `work`)."""
+    from .scene import distractor_mesh
+
+    sc = cfg.scene
     rng = np.random.default_rng([int(split_seed), int(im_id)])
     obj_ids = sorted(models)
     n_obj = int(rng.integers(sc.objects_per_image[0], sc.objects_per_image[1] + 1))
     n_dis = int(rng.integers(sc.distractors[0], sc.distractors[1] + 1))
     chosen = [int(obj_ids[rng.integers(len(obj_ids))]) for _ in range(n_obj)]
+    mesh_files = asset_files(sc.distractors_dir, MESH_SUFFIXES) if sc.distractors_dir else []
     distractors = []
     for j in range(n_dis):
-        kind = "box" if rng.uniform() < 0.5 else "cylinder"
-        size = rng.uniform(30, 90, size=3)
-        if kind == "cylinder":
-            size[1] = size[0]
-        d = Distractor(kind, size.tolist(), np.eye(3).tolist(), [0.0, 0.0, 0.0],
-                       rng.uniform(0.05, 0.9, size=3).tolist())
-        path = Path(work) / f"distractor_{j}.ply"
+        d = _draw_distractor(rng, mesh_files)
+        path = work / f"distractor_{j}.ply"
         distractor_mesh(d).export(path)
         distractors.append((d, str(path)))
     meshes = [(str(models[i][0]), models[i][1]) for i in chosen] + [(p, distractor_mesh(d)) for d, p in distractors]
-    for _ in range(DROP_TRIES):     # a body still rocking after 10 s (a ball on a handle): drop them again
-        rest, info = settle(drop_poses(meshes, rng, sc.drop_area_mm, where=cfg.path), sc.table_half_mm, threads=threads,
-                            work_dir=Path(work) / "settle")
-        posed = [posed_vertices(b, m) for b, (_, m) in zip(rest, meshes, strict=True)]
-        if info["settled"] and all(np.abs(v[:, :2]).max() < sc.table_half_mm for v in posed):
-            break
-    else:
-        raise InputError(cfg.path, f"scene: image {im_id}'s bodies did not come to rest on the table in "
-                                   f"{DROP_TRIES} drops: widen table_half_mm or drop_area_mm")
+    return _Drop(int(im_id), rng, chosen, distractors, meshes)
+
+
+def _draw_distractor(rng: np.random.Generator, mesh_files: list):
+    """A box or cylinder 30-90 mm, or (given mesh files) one of them scaled to a largest extent of 40-120 mm; a
+    random PBR material (colour, roughness, a third of them metallic). Its pose is set by the drop."""
+    from .io import read_mesh
+    from .scene import Distractor
+
+    color = rng.uniform(0.05, 0.9, size=3).tolist()
+    look = {"roughness": float(rng.uniform(0.1, 0.9)), "metallic": float(rng.uniform() < 1 / 3)}
+    if mesh_files:
+        path = mesh_files[int(rng.integers(len(mesh_files)))]
+        extents = read_mesh(path).extents
+        if not np.all(np.isfinite(extents)) or extents.max() <= 0:
+            raise InputError(path, "scene.distractors_dir: mesh has no extent")
+        scale = float(rng.uniform(40, 120) / extents.max())
+        return Distractor("mesh", (extents * scale).tolist(), np.eye(3).tolist(), [0.0, 0.0, 0.0], color,
+                          mesh_path=str(path), scale=scale, **look)
+    kind = "box" if rng.uniform() < 0.5 else "cylinder"
+    size = rng.uniform(30, 90, size=3)
+    if kind == "cylinder":
+        size[1] = size[0]
+    return Distractor(kind, size.tolist(), np.eye(3).tolist(), [0.0, 0.0, 0.0], color, **look)
+
+
+def _table_assets(sc, rng: np.random.Generator) -> dict:
+    """render.Tabletop's optional parts: a photo on the table, walls, an environment map (drawn only when set)."""
+    out = {}
+    if sc.table_textures_dir:
+        files = asset_files(sc.table_textures_dir, IMAGE_SUFFIXES)
+        out.update(texture=files[int(rng.integers(len(files)))], texture_tile_mm=float(rng.uniform(200, 800)),
+                   texture_rotation_deg=float(rng.uniform(0, 360)))
+    if sc.walls:
+        out.update(walls=True, wall_color=rng.uniform(0.2, 0.9, 3).tolist())
+    if sc.hdri_dir:
+        files = asset_files(sc.hdri_dir, HDRI_SUFFIXES)
+        out.update(hdri=files[int(rng.integers(len(files)))], hdri_rotation_deg=float(rng.uniform(0, 360)),
+                   hdri_strength=float(rng.uniform(*sc.hdri_strength)))
+    return out
+
+
+def _place_camera(cfg, d: _Drop):
+    """The settled image's camera, screen depth, table look and lights: its scene.Scene."""
+    from .render import AreaLight, Tabletop
+    from .scene import Instance, Scene, visible_fraction
+
+    sc, cam, rng, n_obj = cfg.scene, cfg.camera, d.rng, len(d.chosen)
+    posed = [posed_vertices(b, m) for b, (_, m) in zip(d.rest, d.meshes, strict=True)]
     spheres = [(v.mean(0), float(np.linalg.norm(v - v.mean(0), axis=1).max())) for v in posed]
     glass_pts = [v[:: max(1, len(v) // 800)] for v in posed[:n_obj]]
     target = np.mean([c for c, _ in spheres[:n_obj]], axis=0)
@@ -176,16 +264,16 @@ def sample_tabletop(cfg, models: dict, split_seed: int, im_id: int, work, thread
                >= sc.min_visible_fraction for k, p in enumerate(glass_pts)):
             break
     else:
-        raise InputError(cfg.path, f"scene: no camera keeps image {im_id}'s {n_obj} glass objects "
+        raise InputError(cfg.path, f"scene: no camera keeps image {d.im_id}'s {n_obj} glass objects "
                                    f"{sc.min_visible_fraction} visible: lower min_visible_fraction or "
                                    "objects_per_image")
 
     def to_camera(b):
         return (R @ np.asarray(b.R)).tolist(), (R @ np.asarray(b.t) + t).tolist()
 
-    instances = [Instance(i, *to_camera(b)) for i, b in zip(chosen, rest[:n_obj], strict=True)]
-    dis = [Distractor(d.kind, d.size, *to_camera(b), d.color) for (d, _), b in zip(distractors, rest[n_obj:],
-                                                                                  strict=True)]
+    instances = [Instance(i, *to_camera(b)) for i, b in zip(d.chosen, d.rest[:n_obj], strict=True)]
+    dis = [dataclasses.replace(x, R=R_c, t=t_c) for (x, _), b in zip(d.distractors, d.rest[n_obj:], strict=True)
+           for R_c, t_c in [to_camera(b)]]
     screen = max(float(c[2]) + r for c, r in cams[:n_obj]) + sc.screen_offset_mm
     lights = [AreaLight([float(rng.uniform(-300, 300)), float(rng.uniform(-300, 300)),
                          float(rng.uniform(500, 900))], float(rng.uniform(200, 500)), float(rng.uniform(1, 6)),
@@ -196,5 +284,5 @@ def sample_tabletop(cfg, models: dict, split_seed: int, im_id: int, work, thread
                      roughness=float(rng.uniform(0.2, 0.9)), texture_cells_per_m=float(rng.uniform(5, 60)),
                      sun_elevation_deg=float(rng.uniform(*sc.sun_elevation_deg)),
                      sun_azimuth_deg=float(rng.uniform(0, 360)), sky_strength=float(rng.uniform(*sc.sky_strength)),
-                     area_lights=lights)
-    return Scene(int(im_id), instances, dis, screen, background_seed=int(rng.integers(2 ** 31)), tabletop=table)
+                     area_lights=lights, **_table_assets(sc, rng))
+    return Scene(int(d.im_id), instances, dis, screen, background_seed=int(rng.integers(2 ** 31)), tabletop=table)

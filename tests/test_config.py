@@ -116,3 +116,23 @@ def test_tabletop_configs_and_their_camera_ranges(tmp_path):
         data["scene"][key] = value
         with pytest.raises(InputError, match=msg):
             parse_config(data, tmp_path / "x.yaml")
+
+
+def test_tabletop_asset_folders_resolve_and_must_hold_files(tmp_path):
+    """scene.*_dir keys: relative to the config, a folder with at least one file of its kind; else one line naming
+    the key."""
+    (tmp_path / "tex").mkdir()
+    (tmp_path / "tex" / "wood.jpg").write_bytes(b"")
+    (tmp_path / "empty").mkdir()
+    data = _base()
+    data["scene"].update(kind="tabletop", table_half_mm=500, table_textures_dir="tex", walls=True)
+    c = parse_config(data, tmp_path / "x.yaml")
+    assert c.scene.table_textures_dir == str((tmp_path / "tex").resolve()) and c.scene.walls
+    for key, value, msg in [("hdri_dir", "empty", r"scene.hdri_dir: no .hdr/.exr files in the folder"),
+                            ("distractors_dir", "nowhere", "scene.distractors_dir is not a folder"),
+                            ("table_textures_dir", 3, "scene.table_textures_dir: expected")]:
+        bad = _base()
+        bad["scene"].update(kind="tabletop", table_half_mm=500, **{key: value})
+        with pytest.raises(InputError, match=msg) as e:
+            parse_config(bad, tmp_path / "x.yaml")
+        assert "\n" not in str(e.value)

@@ -159,9 +159,67 @@ def test_tabletop_image_masks_visibility_and_the_unoccluded_matte(tmp_path):
     assert (matte.mask ^ amodal_rear).sum() <= 2
 
 
+def _assets(folder):
+    """A red/blue checker photo, a constant environment map (linear 0.25, 0.5, 0.125: exact in
+    Radiance RGBE) and a torus mesh (mm)."""
+    import cv2
+
+    for sub in ("tex", "hdri", "mesh"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    checker = np.zeros((64, 64, 3), np.uint8)
+    checker[:32, :32] = checker[32:, 32:] = (0, 0, 255)       # BGR: red
+    checker[:32, 32:] = checker[32:, :32] = (255, 0, 0)       # blue
+    cv2.imwrite(str(folder / "tex" / "checker.png"), checker)
+    cv2.imwrite(str(folder / "hdri" / "flat.hdr"), np.full((8, 16, 3), (0.125, 0.5, 0.25), np.float32))
+    trimesh.creation.torus(30.0, 10.0).export(folder / "mesh" / "torus.ply")
+    return folder
+
+
+@pytest.mark.blender
+def test_tabletop_assets_photo_table_environment_map_mesh_distractor_and_walls(tmp_path):
+    """A photo on the table (both checker colours show), an environment map seen as it is where rays leave the
+    scene (x its strength), a mesh distractor whose index-pass silhouette is its z-buffered mesh, and walls that
+    close the view where the sky was."""
+    import dataclasses
+
+    from matting_render.depth_render import mesh_arrays, render_depth
+    from matting_render.render import AreaLight, SceneImage, Tabletop, run_blender_script
+    from matting_render.scene import Distractor, distractor_mesh
+
+    assets = _assets(tmp_path / "assets")
+    W, H, K = 160, 120, [[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]]
+    R_ct, t_ct = camera_on_shell([0.0, 0.0, 30.0], 400.0, -90.0, 10.0)
+    torus = Distractor("mesh", [80.0, 80.0, 20.0], R_ct.tolist(), (R_ct @ [0.0, -60.0, 10.0] + t_ct).tolist(),
+                       [0.8, 0.8, 0.8], roughness=0.3, metallic=1.0, mesh_path=str(assets / "mesh" / "torus.ply"))
+    raw = {}
+    for walls in (False, True):
+        table = Tabletop(R=R_ct.tolist(), t=t_ct.tolist(), half_mm=400.0, colors=[[0.5] * 3, [0.5] * 3],
+                         roughness=0.5, texture_cells_per_m=20.0, sun_elevation_deg=40.0, sun_azimuth_deg=30.0,
+                         sky_strength=0.5, area_lights=[AreaLight([200.0, -300.0, 600.0], 300.0, 80.0, [1, 1, 1])],
+                         texture=str(assets / "tex" / "checker.png"), texture_tile_mm=200.0, walls=walls,
+                         hdri=str(assets / "hdri" / "flat.hdr"), hdri_rotation_deg=70.0, hdri_strength=2.0)
+        img = SceneImage(out_dir=str(tmp_path / f"img{walls}"), K=K, width=W, height=H, screen_depth=0.0,
+                         background="", world_color=[0, 0, 0], world_strength=0.0, rgb_samples=4, denoise=False,
+                         objects=[], distractors=[torus], tabletop=table)
+        run_blender_script("render_scene.py", {"images": [dataclasses.asdict(img)]})
+        raw[walls] = np.load(tmp_path / f"img{walls}" / "raw.npz")
+    idx, rgb = raw[False]["index"], raw[False]["rgb"]
+    sky = (idx == 0)
+    inner = sky[1:-1, 1:-1] & sky[:-2, 1:-1] & sky[2:, 1:-1] & sky[1:-1, :-2] & sky[1:-1, 2:]
+    assert inner.sum() > 0.1 * W * H
+    assert np.allclose(rgb[1:-1, 1:-1][inner], [0.5, 1.0, 0.25], atol=1e-4)   # the map x 2, rotation aside
+    table = rgb[idx == 2000]
+    red, blue = table[:, 0] > 2 * table[:, 2], table[:, 2] > 2 * table[:, 0]
+    assert red.mean() > 0.15 and blue.mean() > 0.15
+    expect = render_depth(mesh_arrays(distractor_mesh(torus)), torus.R, torus.t, K, W, H) > 0
+    assert expect.sum() > 100 and ((idx == 1000) ^ expect).sum() <= 0.03 * expect.sum() + 4
+    assert (raw[True]["index"] == 0).sum() == 0 and (raw[True]["index"] == 1000).sum() == (idx == 1000).sum()
+
+
 @pytest.fixture(scope="module")
 def tabletop_dataset(tmp_path_factory):
-    """`matting-render render` of a tiny tabletop config: 2 images of 2 glass objects and a distractor."""
+    """`matting-render render` of a tiny tabletop config: 2 images of 2 glass objects and two mesh distractors from
+    a folder, a photo on the table, an environment map and walls."""
     import subprocess
     import sys
     from pathlib import Path
@@ -174,7 +232,10 @@ def tabletop_dataset(tmp_path_factory):
     data["splits"] = {"train_pbr": {"views": 2, "seed": 1}}
     data["scene"] = {"kind": "tabletop", "distance_mm": [450, 550], "elevation_deg": [30, 50],
                      "objects_per_image": [2, 2], "distractors": [1, 1], "min_visible_fraction": 0.3,
-                     "screen_offset_mm": 100, "drop_area_mm": 150}
+                     "screen_offset_mm": 100, "drop_area_mm": 150, "walls": True}
+    assets = _assets(tmp / "assets")
+    data["scene"].update(table_textures_dir=str(assets / "tex"), hdri_dir=str(assets / "hdri"),
+                         distractors_dir=str(assets / "mesh"), distractors=[2, 2])
     data["render"].update(rgb_samples=4, rho_samples=8)
     cfg = tmp / "tabletop.yaml"
     cfg.write_text(yaml.safe_dump(data))
