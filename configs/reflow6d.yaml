@@ -54,3 +54,5 @@ train:
   ckpt_every: 1000
   seed: 0
   device: auto
+  amp: none                 # none | bf16: forward pass under bf16 autocast (CUDA; docs/MODEL.md)
+  channels_last: true       # NHWC convolutions

@@ -1,9 +1,11 @@
-"""`reflow6d` command line: train, evaluate, predict (imported lazily: `--help` does not load torch)."""
+"""`reflow6d` command line: pack, train, evaluate, predict (imported lazily: `--help` does not load torch).
+Without click (the learner machine): `python -m reflow6d.learner` (train and evaluate)."""
 from matting_render.cli import make_group
 
 COMMANDS = {
-    "train": "reflow6d.train:train_cmd",
-    "evaluate": "reflow6d.evaluate:evaluate_cmd",
+    "pack": "reflow6d.commands:pack_cmd",
+    "train": "reflow6d.commands:train_cmd",
+    "evaluate": "reflow6d.commands:evaluate_cmd",
     "predict": "reflow6d.predict:predict_cmd",
 }
 

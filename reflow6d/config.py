@@ -19,6 +19,7 @@ from matting_render.errors import InputError
 from matting_render.validation import boolean, check_keys, choice, err, number, read_yaml, section, string
 
 MODES = ("refractive", "geometric")
+AMP_MODES = ("none", "bf16")
 RESNETS = ("resnet18", "resnet34")
 ABLATIONS = ("no_flow", "no_rho", "no_composite", "geometric")
 BACKBONE_STRIDE = 32
@@ -89,6 +90,8 @@ class TrainConfig:
     ckpt_every: int = 1000
     seed: int = 0
     device: str = "auto"           # auto | cpu | cuda | cuda:N
+    amp: str = "none"              # none | bf16: the forward pass under bf16 autocast (losses in float32)
+    channels_last: bool = True     # NHWC convolutions (what training always ran before the switch)
 
 
 @dataclass
@@ -188,7 +191,8 @@ FIELDS = {
     "train": {"iterations": _int(0), "batch_size": _int(1), "lr": _float(0.0, lo_open=True),
               "weight_decay": _float(0.0), "warmup_iters": _int(0), "warmup_factor": _float(0.0, 1.0),
               "anneal_point": _float(0.0, 1.0), "log_every": _int(1), "ckpt_every": _int(1),
-              "seed": _int(0, 2 ** 31 - 1), "device": _device},
+              "seed": _int(0, 2 ** 31 - 1), "device": _device, "amp": _choice(AMP_MODES),
+              "channels_last": _bool},
 }
 
 
@@ -293,26 +297,46 @@ def load_config(path, overrides=(), settings=()) -> Config:
     + `settings` ((label, 'SECTION.KEY', value) of typed command-line options) -> validated Config. A bad value
     is an InputError naming its source: the file, `--set SECTION.KEY=VALUE`, or the option's label."""
     path = Path(path)
-    d = read_config_file(path)
-    cfg = config_from_dict(d, path)
+    return config_with_overrides(read_config_file(path), path, overrides, settings)
+
+
+def config_with_overrides(d: dict, source, overrides=(), settings=(), parse_value=None) -> Config:
+    """load_config's work on a config mapping already read (`source` names it in errors). `parse_value(raw,
+    source, key)` reads an override's value: YAML by default, `json_value` where PyYAML is missing."""
+    d = dict(d)
+    cfg = config_from_dict(d, source)
     for text in overrides:
-        source = f"--set {text}"
-        cfg = _override(d, *_parse_override(text, source), source)
+        label = f"--set {text}"
+        cfg = _override(d, *_parse_override(text, label, parse_value or yaml_value), label)
     for label, key, value in settings:
         cfg = _override(d, key, value, label)
     return cfg
 
 
-def _parse_override(text: str, source: str) -> tuple[str, object]:
+def yaml_value(raw: str, source: str, key: str):
     import yaml
 
+    try:
+        return yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise InputError(source, f"{key}: value {raw!r} is not valid YAML") from None
+
+
+def json_value(raw: str, source: str, key: str):
+    """An override's value as JSON (numbers, true / false, null, lists), else the text itself (names, paths)."""
+    import json
+
+    try:
+        return json.loads(raw)
+    except ValueError:
+        return raw
+
+
+def _parse_override(text: str, source: str, parse_value) -> tuple[str, object]:
     key, sep, raw = text.partition("=")
     if not sep or "." not in key:
         raise InputError(source, "expected SECTION.KEY=VALUE")
-    try:
-        return key, yaml.safe_load(raw)
-    except yaml.YAMLError:
-        raise InputError(source, f"{key}: value {raw!r} is not valid YAML") from None
+    return key, parse_value(raw, source, key)
 
 
 def _override(d: dict, key: str, value, source: str) -> Config:

@@ -7,11 +7,14 @@ length by s, so the flow (full-image pixels on disk) becomes s * flow in the cro
 pixels of the output map (s = out_res / side), the units `grid_sample` needs in the compositing loss.
 Training crops are centred on the box GDRNPP's BBOX_TYPE names (AMODAL_CLIP by default); docs/FORMATS.md has the
 choices (invalid matte pixels in a new background, soft edges, the colour sequence).
+A sample is made from a *frame* (the instance's images and matte) and a `CropRecord` (its pose, camera and box):
+`BOPMatteDataset` reads whole images from a BOP folder; `reflow6d.pack.PackedDataset` reads windows of them from a
+packed file, the same code cutting the same crops (a window is the image seen through `frame_scale`, `frame_offset`).
 """
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -20,7 +23,6 @@ import torch
 
 from matting_render import bop, io
 from matting_render.backgrounds import BackgroundSource, linear_to_srgb, srgb_to_linear
-from matting_render.composite import composite
 from matting_render.errors import InputError
 
 from . import geometry
@@ -38,6 +40,20 @@ class ObjectModel:
     info: dict            # models_info entry
     xyz_min: np.ndarray   # (3,)
     xyz_size: np.ndarray  # (3,)
+    # {max_sym_disc_step: get_symmetry_transformations(info, step)} computed beforehand (a pack stores them: the
+    # learner machine has no scipy, which sampling a continuous symmetry needs)
+    symmetries: dict = field(default_factory=dict)
+
+
+def symmetry_transformations(model, max_sym_disc_step: float) -> list[dict]:
+    """get_symmetry_transformations of an object (anything with .info; ObjectModel), the precomputed ones where
+    `model.symmetries` holds them."""
+    pre = getattr(model, "symmetries", {})
+    if max_sym_disc_step in pre:
+        return pre[max_sym_disc_step]
+    from .metrics import get_symmetry_transformations
+
+    return get_symmetry_transformations(model.info, max_sym_disc_step)
 
 
 # ------------------------------------------------------------------------------------------------ dataset index
@@ -124,9 +140,11 @@ def crop_matrix(center, side: float, res: int) -> np.ndarray:
                      [0.0, s, (res - 1) / 2.0 - s * center[1]]])
 
 
-def warp(img: np.ndarray, M: np.ndarray, res: int, nearest: bool, border=0.0) -> np.ndarray:
+def warp(img: np.ndarray, M: np.ndarray, res, nearest: bool, border=0.0) -> np.ndarray:
+    """img through the 2x3 affine M into res x res pixels (res an int) or (width, height) (a tuple)."""
     flags = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
-    out = cv2.warpAffine(img, M, (res, res), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    size = (res, res) if np.isscalar(res) else tuple(int(v) for v in res)
+    out = cv2.warpAffine(img, M, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
     return out[..., None] if img.ndim == 3 and out.ndim == 2 else out
 
 
@@ -162,9 +180,12 @@ def replace_background(rgb: np.ndarray, bg_linear: np.ndarray, flow: np.ndarray,
     rho * B(p + flow). An invalid one sends its ray nowhere on the screen (total internal reflection, a ray that
     misses the screen): what it shows does not depend on the screen, so it keeps the original image's pixel I:
         C = (1 - alpha) B + (alpha - invalid) rho B(p + flow) + invalid I."""
+    from .losses import composite_torch  # matting_render.composite's torch twin (that module needs click)
+
     inv = np.asarray(invalid, np.float32)
-    out = composite(bg_linear, flow, rho, alpha - inv) + inv[..., None] * (srgb_to_linear(rgb) - bg_linear)
-    return linear_to_srgb(out)
+    chw = lambda a: torch.from_numpy(np.ascontiguousarray(np.atleast_3d(a).transpose(2, 0, 1), np.float32))[None]  # noqa: E731
+    c = composite_torch(chw(bg_linear), chw(flow), chw(rho), chw(alpha - inv))[0].permute(1, 2, 0).numpy()
+    return linear_to_srgb(c + inv[..., None] * (srgb_to_linear(rgb) - bg_linear))
 
 
 # GDRNPP's colour sequence (COLOR_AUG_CODE of its convnext configs, imgaug on uint8 images; INPUT.COLOR_AUG_PROB
@@ -208,6 +229,18 @@ def color_sequence(res: int) -> tuple:
     )
 
 
+def check_color_ops(cfg: DataConfig) -> None:
+    """Before training: the colour sequence needs kornia (the learner machine may lack it): one line, not a
+    failure in the first batch."""
+    if cfg.augment and cfg.color_jitter > 0:
+        try:
+            import kornia.augmentation  # noqa: F401
+        except ImportError:
+            raise InputError("data.color_jitter", f"{cfg.color_jitter}: GDRNPP's colour sequence needs kornia, "
+                                                  "which does not import here; install it or set "
+                                                  "data.color_jitter=0") from None
+
+
 def color_augment(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """GDRNPP's colour sequence on an sRGB crop (HxWx3 float in [0, 1]), reproducible from `rng` alone: kornia
     draws from torch's global generator, which is forked, seeded from `rng` and restored around the call."""
@@ -247,60 +280,53 @@ def check_files(instances: list[bop.Instance]) -> None:
                                         f"{', '.join(kinds)}); render the mattes with matting-render")
 
 
-class BOPMatteDataset(torch.utils.data.Dataset):
-    """Crops and targets for every instance of `obj_ids` in one split of a BOP folder with mattes."""
+@dataclass
+class CropRecord:
+    """What a training crop needs of its instance besides the frame."""
+    obj_id: int
+    R: np.ndarray            # (3, 3) model to camera
+    t: np.ndarray            # (3,) mm
+    K: np.ndarray            # (3, 3)
+    bbox: np.ndarray         # the training box (x, y, w, h), image pixels (training_box)
+    image_wh: tuple          # (W, H) of the whole image
+    screen: bool             # the RGB shows the object in front of the screen (background replacement allowed)
+    frame_scale: float = 1.0                  # frame pixel = frame_scale * image pixel + frame_offset
+    frame_offset: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
-    def __init__(self, root, obj_ids, cfg: DataConfig, n_regions: int = ModelConfig.n_regions,
-                 normalisation=(IMAGENET_MEAN, IMAGENET_STD)):
-        """`n_regions`: the model's (model.n_regions), for the region targets; `normalisation`: the backbone's
-        (mean, std) of an image in [0, 1] (model.input_normalisation)."""
-        self.root, self.cfg = Path(root), cfg
-        self.mean, self.std = (np.asarray(v, np.float32) for v in normalisation)
-        self.obj_ids = list(obj_ids)
-        self.instances = load_instances(self.root, cfg.split, self.obj_ids, cfg.min_visib)
-        check_files(self.instances)
-        self.models = object_models(self.root, self.obj_ids, cfg.n_model_points, n_regions)
-        self.backgrounds = BackgroundSource(cfg.bg_folder or None)
-        self._cache: dict[int, dict] = {}
-        self._rng = None
 
-    def __len__(self):
-        return len(self.instances)
+class CropDataset(torch.utils.data.Dataset):
+    """Zoom-in crops and targets from frames. A subclass sets cfg, obj_ids, models, backgrounds, mean, std and
+    gives __len__, load_frame(i) ({"rgb" HxWx3 float [0, 1], "mask" and "valid" bool, "flow" HxWx2 in frame
+    pixels, "rho", "xyz" mm, optionally "regions" uint8 labels}) and record(i, frame) (a CropRecord)."""
+
+    cfg: DataConfig
+    _rng, _rng_seed = None, None
 
     @property
     def rng(self) -> np.random.Generator:
-        # seeded from torch so that torch.manual_seed and DataLoader worker seeds make runs reproducible
-        if self._rng is None:
-            self._rng = np.random.default_rng(torch.initial_seed() % (2 ** 63))
+        # seeded from torch's seed, so torch.manual_seed makes runs reproducible; drawn anew when that seed changes:
+        # each DataLoader worker (its own torch seed, base + worker id) draws its own stream even when the dataset
+        # was copied into it with a generator the main process had already used
+        seed = torch.initial_seed()
+        if self._rng is None or self._rng_seed != seed:
+            self._rng, self._rng_seed = np.random.default_rng(seed % (2 ** 63)), seed
         return self._rng
 
-    def load_frame(self, i: int) -> dict:
-        if i in self._cache:
-            return self._cache[i]
-        ins = self.instances[i]
-        matte = bop.read_matte(ins)   # the amodal mask is not used: the network learns the visible one
-        fr = {"rgb": io.to_unit_float(bop.read_rgb(ins)), "mask": bop.read_mask(ins.path("mask_visib")),
-              "flow": matte.flow, "valid": matte.valid, "rho": matte.rho, "xyz": bop.read_xyz(ins)}
-        if fr["rgb"].shape[:2] != fr["mask"].shape:
-            raise InputError(ins.path("rgb"), f"size differs from {ins.path('mask_visib')}")
-        if self.cfg.cache:
-            self._cache[i] = fr
-        return fr
-
     def __getitem__(self, i: int) -> dict:
-        cfg, ins = self.cfg, self.instances[i]
-        fr, rng = self.load_frame(i), self.rng
-        H, W = fr["rgb"].shape[:2]
+        cfg, fr, rng = self.cfg, self.load_frame(i), self.rng
+        rec = self.record(i, fr)
+        W, H = rec.image_wh
         N = cfg.input_res
         n = N // 4
-        bbox = training_box(ins, cfg.bbox_type)
-        center, side = dzi_crop(bbox, (W, H), cfg.pad_scale, rng if cfg.augment else None,
+        center, side = dzi_crop(rec.bbox, (W, H), cfg.pad_scale, rng if cfg.augment else None,
                                 cfg.dzi_scale, cfg.dzi_shift)
-        rgb, bg = self.input_image(fr, center, side, rng, screen=ins.rfa.get("scene", "screen") == "screen")
-        t = map_targets(fr, self.models[ins.obj_id], center, side, n)
+        # the crop in the frame's pixels (a folder's frame is the image: scale 1, offset 0)
+        f_center, f_side = rec.frame_scale * center + rec.frame_offset, rec.frame_scale * side
+        rgb, bg = self.input_image(fr, f_center, f_side, rng, screen=rec.screen)
+        t = map_targets(fr, self.models[rec.obj_id], f_center, f_side, n)
         coord = crop_pixel_to_image(n, center, side) / np.array([W, H])  # normalised image coordinates
-        box_wh = np.array([max(bbox[2], 1.0), max(bbox[3], 1.0)])
-        site = geometry.site_encode(ins.t / T_UNIT, ins.K, center, box_wh, side, n)
+        box_wh = np.array([max(rec.bbox[2], 1.0), max(rec.bbox[3], 1.0)])
+        site = geometry.site_encode(rec.t / T_UNIT, rec.K, center, box_wh, side, n)
         img = (rgb - self.mean) / self.std
         f32 = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
         return {
@@ -309,9 +335,9 @@ class BOPMatteDataset(torch.utils.data.Dataset):
             "rho": f32(t["rho"][None]), "xyz": f32(t["xyz"].transpose(2, 0, 1)), "xyz_valid": f32(t["has_xyz"][None]),
             "regions": torch.as_tensor(t["regions"]), "coord": f32(coord.transpose(2, 0, 1)),
             "bg": f32(cv2.resize(bg, (n, n), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)),
-            "R": f32(ins.R), "t": f32(ins.t), "site": f32(site), "K": f32(ins.K),
+            "R": f32(rec.R), "t": f32(rec.t), "site": f32(site), "K": f32(rec.K),
             "center": f32(center), "side": torch.tensor(side, dtype=torch.float32), "box_wh": f32(box_wh),
-            "obj_index": torch.tensor(self.obj_ids.index(ins.obj_id)), "index": torch.tensor(i),
+            "obj_index": torch.tensor(self.obj_ids.index(rec.obj_id)), "index": torch.tensor(i),
         }
 
     def input_image(self, fr: dict, center, side: float, rng, screen: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -334,30 +360,75 @@ class BOPMatteDataset(torch.utils.data.Dataset):
         return rgb, bg
 
 
+class BOPMatteDataset(CropDataset):
+    """Crops and targets for every instance of `obj_ids` in one split of a BOP folder with mattes."""
+
+    def __init__(self, root, obj_ids, cfg: DataConfig, n_regions: int = ModelConfig.n_regions,
+                 normalisation=(IMAGENET_MEAN, IMAGENET_STD)):
+        """`n_regions`: the model's (model.n_regions), for the region targets; `normalisation`: the backbone's
+        (mean, std) of an image in [0, 1] (model.input_normalisation)."""
+        self.root, self.cfg = Path(root), cfg
+        self.mean, self.std = (np.asarray(v, np.float32) for v in normalisation)
+        self.obj_ids = list(obj_ids)
+        self.instances = load_instances(self.root, cfg.split, self.obj_ids, cfg.min_visib)
+        check_files(self.instances)
+        self.models = object_models(self.root, self.obj_ids, cfg.n_model_points, n_regions)
+        self.backgrounds = BackgroundSource(cfg.bg_folder or None)
+        self._cache: dict[int, dict] = {}
+
+    def __len__(self):
+        return len(self.instances)
+
+    def load_frame(self, i: int) -> dict:
+        if i in self._cache:
+            return self._cache[i]
+        ins = self.instances[i]
+        matte = bop.read_matte(ins)   # the amodal mask is not used: the network learns the visible one
+        fr = {"rgb": io.to_unit_float(bop.read_rgb(ins)), "mask": bop.read_mask(ins.path("mask_visib")),
+              "flow": matte.flow, "valid": matte.valid, "rho": matte.rho, "xyz": bop.read_xyz(ins)}
+        if fr["rgb"].shape[:2] != fr["mask"].shape:
+            raise InputError(ins.path("rgb"), f"size differs from {ins.path('mask_visib')}")
+        if self.cfg.cache:
+            self._cache[i] = fr
+        return fr
+
+    def record(self, i: int, frame: dict) -> CropRecord:
+        ins = self.instances[i]
+        H, W = frame["rgb"].shape[:2]
+        return CropRecord(ins.obj_id, ins.R, ins.t, ins.K, training_box(ins, self.cfg.bbox_type), (W, H),
+                          ins.rfa.get("scene", "screen") == "screen")
+
+
 def map_targets(fr: dict, model: ObjectModel, center, side: float, n: int) -> dict:
     """The n x n targets of one crop (maps nearest): mask (visible), valid (mask & the matte's valid), flow
     (output-map pixels: full-image px times s = n / side), rho, xyz (normalised by the model box), has_xyz and
-    the region labels."""
+    the region labels (the frame's own when it has them: a pack's, computed from float32 xyz)."""
     M = crop_matrix(center, side, n)
     mask = warp(fr["mask"].astype(np.uint8), M, n, nearest=True) > 0
     xyz = warp(fr["xyz"].astype(np.float32), M, n, nearest=True)
     has_xyz = mask & (np.abs(xyz).sum(-1) > 0)
+    if "regions" in fr:
+        regions = np.where(has_xyz, warp(fr["regions"], M, n, nearest=True), 0).astype(np.int64)
+    else:
+        regions = region_labels(xyz, has_xyz, model.fps)
     return {
         "mask": mask, "valid": (warp(fr["valid"].astype(np.uint8), M, n, nearest=True) > 0) & mask,
         "flow": crop_flow(fr["flow"], M, n), "rho": warp(fr["rho"], M, n, nearest=True, border=1.0),
         "xyz": np.where(has_xyz[..., None], (xyz - model.xyz_min) / model.xyz_size, 0.0), "has_xyz": has_xyz,
-        "regions": region_labels(xyz, has_xyz, model.fps),
+        "regions": regions,
     }
 
 
 def crop_for_inference(rgb_u8: np.ndarray, bbox, input_res: int, pad_scale: float,
-                       normalisation=(IMAGENET_MEAN, IMAGENET_STD)):
+                       normalisation=(IMAGENET_MEAN, IMAGENET_STD), window=None):
     """Test-time crop of an RGB uint8 image: (CHW float32 image normalised by the backbone's (mean, std), centre,
-    side, box_wh)."""
+    side, box_wh), centre and side in image pixels. `window` ((W, H), frame_scale, frame_offset): rgb_u8 is a
+    window of a W x H image (a pack's test crop, CropRecord's frame convention)."""
     mean, std = (np.asarray(v, np.float32) for v in normalisation)
-    H, W = rgb_u8.shape[:2]
+    (W, H), scale, offset = window or (rgb_u8.shape[1::-1], 1.0, np.zeros(2))
     center, side = dzi_crop(bbox, (W, H), pad_scale)
-    img = warp(io.to_unit_float(rgb_u8), crop_matrix(center, side, input_res), input_res, nearest=False)
+    M = crop_matrix(scale * center + np.asarray(offset), scale * side, input_res)
+    img = warp(io.to_unit_float(rgb_u8), M, input_res, nearest=False)
     img = ((img - mean) / std).transpose(2, 0, 1)
     box_wh = np.array([max(bbox[2], 1.0), max(bbox[3], 1.0)])
     return np.ascontiguousarray(img, np.float32), center, side, box_wh

@@ -1,11 +1,12 @@
-"""BOP evaluation of pose estimates on a dataset split, and the `reflow6d evaluate` command.
+"""BOP evaluation of pose estimates on a dataset split or a pack's test crops (`reflow6d evaluate`).
 
 The core, `evaluate_estimates`, takes estimates as plain data (dicts with scene_id, im_id, obj_id, score, R, t,
 time) and computes what bop_toolkit's eval_bop19_pose.py computes (n_top = -1, VSD delta 15 mm, taus and
 thresholds 0.05..0.50 d, MSSD 0.05..0.50 d, MSPD 5..50 px at 640 px width, greedy matching by score, recall pooled
 over the dataset), plus ADD(-S) accuracy at 0.02 / 0.05 / 0.1 d, rotation / translation error statistics and the
-keypoint MAE. The command wraps it around a trained `reflow6d.infer.Predictor`. The dataset is read through
-`matting_render.bop`.
+keypoint MAE. `evaluate_checkpoint` wraps it around a trained `reflow6d.infer.Predictor` (the `reflow6d evaluate`
+command, reflow6d.commands); `evaluate_pack` does the same on a pack's test crops (reflow6d.pack). The dataset is
+read through `matting_render.bop`. No click or scipy here: the learner machine imports this module.
 """
 from __future__ import annotations
 
@@ -13,7 +14,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import click
 import numpy as np
 
 from matting_render import bop
@@ -308,8 +308,6 @@ def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_f
     VSD needs DATASET/SPLIT/SCENE/depth/IM.png (uint16, depth_scale from scene_camera.json, else camera.json);
     with `vsd=False` or depth missing, AR_VSD and AR are None.
     """
-    from tqdm import tqdm
-
     dataset_dir = Path(dataset_dir)
     scenes = bop.read_split(dataset_dir, split)
     targets, targets_source = load_targets(dataset_dir, split, scenes, targets_filename)
@@ -317,21 +315,38 @@ def evaluate_estimates(dataset_dir, split: str, estimates: list[dict], targets_f
     models = _load_models(dataset_dir, obj_ids, max_sym_disc_step)
     camera = bop.read_camera(dataset_dir)
     width = _image_width(camera)
+
+    def view(scene_id, im_id, im_targets, want_depth):
+        return _image_view(scenes[scene_id], im_id, im_targets, camera, width, want_depth, visib_gt_min)
+
+    head = {"dataset": dataset_dir.name, "split": split, "targets": targets_source, "image_width": width}
+    return score_estimates(head, targets, view, models, estimates, vsd, vsd_delta, vsd_taus, max_sym_disc_step,
+                           visib_gt_min, progress)
+
+
+def score_estimates(head: dict, targets: list, view, models: dict, estimates: list[dict], vsd: bool = True,
+                    vsd_delta: float = M.VSD_DELTA, vsd_taus=M.VSD_TAUS, max_sym_disc_step: float = M.MAX_SYM_DISC_STEP,
+                    visib_gt_min: float = -1.0, progress: bool = True) -> dict:
+    """evaluate_estimates from what it read: `head` (dataset, split, targets, image_width of the result), the
+    targets, `view(scene_id, im_id, im_targets, want_depth)` -> _ImageView of a target image, and the _Model of
+    each target object (`models`). A dataset folder or a pack (reflow6d.pack) provides them."""
+    from tqdm import tqdm
+
     by_key = _estimates_by_key(estimates)
     scores = _Scores({k: [] for k in KINDS}, [[] for _ in vsd_taus])
     have_vsd = vsd          # turns False at the first image without a depth file
     items = sorted(_targets_by_image(targets).items())
     for (scene_id, im_id), im_targets in tqdm(items, desc="evaluate", unit="img", disable=not progress):
-        image = _image_view(scenes[scene_id], im_id, im_targets, camera, width, have_vsd, visib_gt_min)
+        image = view(scene_id, im_id, im_targets, have_vsd)
         have_vsd = have_vsd and image.depth is not None
         for obj_id, inst_count in sorted(im_targets.items()):
             cand = sorted(by_key.get((scene_id, im_id, obj_id), []), key=lambda x: x[1]["score"],
                           reverse=True)[:inst_count]
             _score_object(scores, image, obj_id, cand, models[obj_id], vsd_delta, vsd_taus)
 
-    result = {"dataset": dataset_dir.name, "split": split, "targets": targets_source,
-              "n_estimates": len(estimates), "image_width": width, "vsd_delta": vsd_delta,
-              "visib_gt_min": visib_gt_min, "max_sym_disc_step": max_sym_disc_step}
+    result = dict(head, n_estimates=len(estimates), vsd_delta=vsd_delta, visib_gt_min=visib_gt_min,
+                  max_sym_disc_step=max_sym_disc_step)
+    obj_ids = sorted({t["obj_id"] for t in targets})
     result.update(_summary(scores, have_vsd, lambda g: True))
     result["per_object"] = {str(o): _summary(scores, have_vsd, lambda g, o=o: g["obj_id"] == o) for o in obj_ids}
     result["recall_curves"] = _recall_curves(scores, have_vsd, vsd_taus)
@@ -604,25 +619,18 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
     from .bop_results import results_filename, write_results
 
     data, out = Path(data), Path(out)
-    checkpoints = [Path(c) for c in (checkpoint if isinstance(checkpoint, (list, tuple)) else [checkpoint])]
+    checkpoints = _checkpoint_files(checkpoint)
     _check_box_noise(detections, [box_noise])
-    for c in checkpoints:
-        if not c.is_file():
-            raise InputError(c, "checkpoint not found")
     names = bop.object_names(data)        # read first: a bad objects.yaml fails before the predictions
     infos = bop.read_models_info(data)
     scenes = bop.read_split(data, split)
     targets, _ = load_targets(data, split, scenes, targets_filename)
     dets = load_detections(detections) if detections else None
-    predictors = _predictors(checkpoints, device, infos, names, data, runtime)
+    predictors = _predictors(checkpoints, device, infos, names, bop.models_info_path(data),
+                             bop.objects_yaml_path(data), runtime)
     jobs, boxes = target_boxes(data, scenes, targets, {int(o) for p in predictors for o in p.obj_ids}, dets,
                                box_noise, box_seed)
-    runs = []
-    for p in predictors:
-        own = {int(o) for o in p.obj_ids}
-        mine = {k: [j for j in v if j[0] in own] for k, v in jobs.items()}
-        runs.append(run_predictor(p, scenes, {k: v for k, v in mine.items() if v}, progress))
-    estimates = _same_time_per_image(runs)
+    estimates = _per_predictor(predictors, jobs, lambda p, mine: run_predictor(p, scenes, mine, progress))
     if detections:
         boxes.update(file=str(detections), description=f"detections {detections}")
     out.mkdir(parents=True, exist_ok=True)
@@ -635,6 +643,114 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
     return result, {"metrics_json": mj, "metrics_md": md, "csv": csv, "overlays": overlays}
 
 
+def evaluate_pack(pack_path, checkpoint, out, method="reflow6d", device="cpu", vsd=True, progress=True,
+                  runtime="auto") -> tuple[dict, dict]:
+    """evaluate_checkpoint on a pack's test crops (reflow6d.pack: the GT visible boxes; no overlays, the pack holds
+    no whole images). The same scores as from the folder, up to the crops (docs/MODEL.md, the pack)."""
+    from .bop_results import results_filename, write_results
+    from .pack import read_pack
+
+    pack, out = read_pack(pack_path), Path(out)
+    test = pack.meta["test"]
+    if not test.get("n"):
+        raise InputError(pack.path, "holds no test crops (packed with --test-split '')")
+    predictors = _predictors(_checkpoint_files(checkpoint), device, pack.models_info, pack.names, pack.path,
+                             pack.path, runtime)
+    images = {(im["scene_id"], im["im_id"]): (k, im) for k, im in enumerate(test["images"])}
+    estimates = _per_predictor(predictors, _pack_jobs(pack, predictors),
+                               lambda p, mine: _run_on_windows(p, mine, images, progress))
+    out.mkdir(parents=True, exist_ok=True)
+    csv = write_results(out / results_filename(method, pack.meta["dataset"], test["split"]), estimates)
+
+    def view(scene_id, im_id, im_targets, want_depth):
+        from .pack import test_depth
+
+        k, im = images[(scene_id, im_id)]
+        valid = _gt_valid(im["gts"], im["gt_info"], im_targets, visib_gt_min=-1.0)
+        return _ImageView(scene_id, im_id, im["gts"], np.asarray(im["K"], np.float64).reshape(3, 3), valid,
+                          im["width"], test_depth(pack, k) if want_depth else None)
+
+    from .data import symmetry_transformations
+
+    models = {}
+    for o in sorted({t["obj_id"] for t in test["targets"]}):
+        info = pack.models_info[o]
+        models[o] = _Model(info, pack.mesh(o), symmetry_transformations(pack.object_model(o), M.MAX_SYM_DISC_STEP),
+                           M.model_keypoints(info))
+    head = {"dataset": pack.meta["dataset"], "split": test["split"], "targets": test["targets_source"],
+            "image_width": test["image_width"]}
+    result = score_estimates(head, test["targets"], view, models, estimates, vsd, progress=progress)
+    result.update(method=method, boxes=test["boxes"], pack=str(pack.path))
+    files = [str(c) for c in _checkpoint_files(checkpoint)]
+    result["checkpoint"] = files[0] if len(files) == 1 else files
+    mj, md = write_reports(result, out, pack.names)
+    return result, {"metrics_json": mj, "metrics_md": md, "csv": csv, "overlays": []}
+
+
+def _pack_jobs(pack, predictors) -> dict:
+    """{(scene_id, im_id): [(obj_id, box, (window, CropRecord))]} of the pack's test crops; the predictors must
+    crop as the pack did (its input_res and pad_scale)."""
+    from .pack import decode_rgb, piece, row_record
+
+    made = pack.meta["config"]["data"]
+    for p in predictors:
+        if (p.cfg.data.input_res, p.cfg.data.pad_scale) != (made["input_res"], made["pad_scale"]):
+            raise InputError(p.path, f"crops at input_res {p.cfg.data.input_res}, pad_scale {p.cfg.data.pad_scale}; "
+                                     f"the pack {pack.path} holds crops at {made['input_res']}, {made['pad_scale']}")
+    jobs: dict = {}
+    rows, ids = pack["test_records"], pack["test_jobs"]
+    for j in range(len(rows)):
+        rec = row_record(rows[j])[0]
+        window = decode_rgb(piece(pack["test_rgb"], pack["test_rgb_ends"], j))
+        jobs.setdefault((int(ids[j, 0]), int(ids[j, 1])), []).append((rec.obj_id, rec.bbox, (window, rec)))
+    return jobs
+
+
+def _run_on_windows(predictor, jobs: dict, images: dict, progress=True) -> list[dict]:
+    """run_predictor on a pack's windows: each box cropped from its window (timed, as predict times its crops)."""
+    from tqdm import tqdm
+
+    from .data import crop_for_inference
+    from .model import input_normalisation
+
+    cfg = predictor.cfg.data
+    norm = input_normalisation(predictor.cfg.model)
+    estimates = []
+    for (scene_id, im_id), im_jobs in tqdm(sorted(jobs.items()), desc="predict", unit="img", disable=not progress):
+        im = images[(scene_id, im_id)][1]
+        K = np.asarray(im["K"], np.float64).reshape(3, 3)
+        t0 = time.perf_counter()
+        crops = [crop_for_inference(win, rec.bbox, cfg.input_res, cfg.pad_scale, norm,
+                                    window=(rec.image_wh, rec.frame_scale, rec.frame_offset))
+                 for _, _, (win, rec) in im_jobs]
+        outs = predictor.predict_crops(crops, K, im_jobs[0][2][1].image_wh, [j[0] for j in im_jobs], t0)
+        elapsed = time.perf_counter() - t0
+        for (obj_id, _, _), o in zip(im_jobs, outs):
+            estimates.append({"scene_id": scene_id, "im_id": im_id, "obj_id": obj_id, "score": float(o["score"]),
+                              "R": np.asarray(o["R"], np.float64).reshape(3, 3),
+                              "t": np.asarray(o["t"], np.float64).reshape(3), "time": elapsed})
+    return estimates
+
+
+def _checkpoint_files(checkpoint) -> list[Path]:
+    checkpoints = [Path(c) for c in (checkpoint if isinstance(checkpoint, (list, tuple)) else [checkpoint])]
+    for c in checkpoints:
+        if not c.is_file():
+            raise InputError(c, "checkpoint not found")
+    return checkpoints
+
+
+def _per_predictor(predictors, jobs: dict, run) -> list[dict]:
+    """Each predictor run (`run(predictor, its jobs)`) on the jobs of its own objects; the estimates with their
+    image's whole time."""
+    runs = []
+    for p in predictors:
+        own = {int(o) for o in p.obj_ids}
+        mine = {k: [j for j in v if j[0] in own] for k, v in jobs.items()}
+        runs.append(run(p, {k: v for k, v in mine.items() if v}))
+    return _same_time_per_image(runs)
+
+
 def _same_time_per_image(runs: list[list[dict]]) -> list[dict]:
     """The estimates of every predictor's run, each carrying its image's whole time (BOP: the same on every row
     of an image): with one checkpoint per object, the sum of their times on that image."""
@@ -645,14 +761,15 @@ def _same_time_per_image(runs: list[list[dict]]) -> list[dict]:
     return [dict(e, time=total[(e["scene_id"], e["im_id"])]) for estimates in runs for e in estimates]
 
 
-def _predictors(checkpoints, device, infos, names, data, runtime="auto") -> list:
-    """One Predictor per checkpoint, each checked against the dataset's objects; no object in two of them."""
+def _predictors(checkpoints, device, infos, names, infos_path, names_path, runtime="auto") -> list:
+    """One Predictor per checkpoint, each checked against the dataset's objects (models_info entries `infos` read
+    from `infos_path`, names from `names_path`); no object in two of them."""
     from .infer import Predictor
 
     predictors, seen = [], {}
     for c in checkpoints:
         p = Predictor.from_checkpoint(c, device=device, runtime=runtime)
-        p.check_objects(infos, bop.models_info_path(data), names, bop.objects_yaml_path(data))
+        p.check_objects(infos, infos_path, names, names_path)
         for o in p.obj_ids:
             if int(o) in seen:
                 raise InputError(c, f"object {o} is also in {seen[int(o)]}: give one checkpoint per object")
@@ -678,60 +795,3 @@ def box_comparison(rows: list[tuple[float, dict]]) -> str:
                      f"{b['n_boxes']} | {b['n_dropped']} | {_fmt(b['mean_iou_with_gt'])} | {_fmt(m['AR'], 1)} | "
                      f"{_fmt(m['AR_MSSD'], 1)} | {_fmt(m['AR_MSPD'], 1)} | {_fmt(m['ADD(-S)']['0.1'], 1)} |")
     return "\n".join(lines) + "\n"
-
-
-@click.command("evaluate")
-@click.option("--data", "data", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="BOP dataset folder (models/, SPLIT/, camera.json, test_targets_bop19.json).")
-@click.option("--split", default="test", show_default=True, help="Split folder to evaluate.")
-@click.option("--checkpoint", required=True, multiple=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Trained ReFlow6D checkpoint (.pt); its objects must match the dataset's models_info.json "
-                   "and objects.yaml (checkpoints that predate the check only get a warning). Repeatable: one "
-                   "checkpoint per object, as `reflow6d train --per-object` writes them.")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Output folder: metrics.json, metrics.md, the BOP results CSV, overlays/.")
-@click.option("--detections", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="BOP detections JSON to take the boxes from (default: the GT visible boxes).")
-@click.option("--box-noise", "box_noise", type=click.FloatRange(min=0), multiple=True, metavar="SIGMA",
-              help="Jitter the GT visible boxes like a detector's, as the paper evaluates on detections: centre "
-                   "shifted by N(0, SIGMA) of the box size per axis, each side scaled by exp(N(0, SIGMA)), "
-                   "clipped to the image (a box left empty is a missed detection); 0: the GT boxes. Repeatable: "
-                   "with several values each is evaluated into its own subfolder of OUT (gt_boxes/, "
-                   "box_noise_SIGMA/) and OUT/boxes.md compares them; with one, OUT holds its files. Not with "
-                   "--detections.")
-@click.option("--box-seed", type=click.IntRange(min=0), default=0, show_default=True,
-              help="Seed of --box-noise: the same seed gives the same boxes (every SIGMA scales the same draws).")
-@click.option("--method", default="reflow6d", show_default=True, help="METHOD part of METHOD_DATASET-test.csv.")
-@click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
-@click.option("--runtime", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
-              help="The network in ONNX Runtime (onnx), PyTorch (torch) or auto, as `reflow6d predict --runtime`.")
-@click.option("--targets", "targets_filename", default="test_targets_bop19.json", show_default=True,
-              help="Targets file in the dataset folder (used for split 'test').")
-@click.option("--no-vsd", is_flag=True, help="Skip VSD (no depth renders); AR_VSD and AR are then not reported.")
-@click.option("--overlays", "n_overlays", default=20, show_default=True, help="Number of overlay images to write.")
-def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, method, device, runtime,
-                 targets_filename, no_vsd, n_overlays):
-    """Run ReFlow6D on a split and score it with the BOP toolkit's metrics (AR, ADD(-S), keypoint MAE)."""
-    noises = list(dict.fromkeys(float(x) for x in box_noise)) or [0.0]
-    _check_box_noise(detections, noises)
-    kw = {"detections": detections, "method": method, "device": device, "runtime": runtime,
-          "targets_filename": targets_filename, "vsd": not no_vsd, "n_overlays": n_overlays, "box_seed": box_seed}
-    if len(noises) == 1:
-        _, paths = evaluate_checkpoint(data, split, list(checkpoint), out, box_noise=noises[0], **kw)
-        click.echo(paths["metrics_md"].read_text())
-        click.echo(f"wrote {paths['metrics_json']}, {paths['metrics_md']}, {paths['csv']} and "
-                   f"{len(paths['overlays'])} overlays in {Path(out) / 'overlays'}")
-        return
-    rows = []
-    for noise in noises:
-        m, _ = evaluate_checkpoint(data, split, list(checkpoint), Path(out) / box_folder(noise), box_noise=noise,
-                                   **kw)
-        rows.append((noise, m))
-    md = Path(out) / "boxes.md"
-    from matting_render.io import atomic_target
-
-    with atomic_target(md) as tmp:
-        tmp.write_text(box_comparison(rows))
-    click.echo(md.read_text())
-    click.echo(f"wrote {md} and, per setting, metrics.json, metrics.md, the results CSV and overlays in "
-               + ", ".join(str(Path(out) / box_folder(n)) for n in noises))

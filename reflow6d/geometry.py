@@ -97,3 +97,13 @@ def site_decode(site, K, crop_center, box_wh, crop_side, out_res):
     ones = torch.ones_like(o[..., :1])
     ray = (torch.linalg.inv(K) @ torch.cat([o, ones], dim=-1)[..., None])[..., 0]
     return ray * (z / ray[..., 2])[..., None]
+
+
+@_numpy_friendly
+def rotation_angle_deg(R_a, R_b):
+    """matting_render.geometry.rotation_angle_deg in torch (that module imports scipy, which the learner machine
+    lacks): angle (degrees) of R_a^T R_b, any leading dims, atan2 of its sine (the antisymmetric part) and cosine."""
+    M = R_a.transpose(-1, -2) @ R_b
+    w = torch.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1) / 2
+    cos = (M.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
+    return torch.rad2deg(torch.atan2(torch.linalg.norm(w, dim=-1), cos))

@@ -72,8 +72,13 @@ def checkpoint_objects(root, obj_ids) -> dict:
     {"obj_names": {obj_id: name} (models/objects.yaml; ids without a name left out), "models_info": {obj_id:
     canonical models_info entry}, "models_info_sha256": models_fingerprint of those entries}."""
     infos = bop.read_models_info(root)
-    entries = {int(o): _canonical(bop.model_info(infos, o, root)) for o in obj_ids}
-    names = bop.object_names(root)
+    return objects_record({int(o): bop.model_info(infos, o, root) for o in obj_ids}, bop.object_names(root), obj_ids)
+
+
+def objects_record(infos: dict, names: dict, obj_ids) -> dict:
+    """checkpoint_objects from models_info entries ({obj_id: entry}) and names ({obj_id: name}) already read (a
+    pack stores them)."""
+    entries = {int(o): _canonical(infos[int(o)]) for o in obj_ids}
     return {"obj_names": {o: names[o] for o in entries if o in names}, "models_info": entries,
             "models_info_sha256": models_fingerprint(entries)}
 
@@ -84,17 +89,20 @@ def _entry_diff(a: dict, b: dict) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------------------ runtimes
-def torch_network(model):
+def torch_network(model, amp: str = "none"):
     """The network as Predictor runs it with runtime torch: eager under inference_mode with NHWC (channels_last)
     convolutions, which oneDNN runs faster than NCHW; weights unchanged (BatchNorm folding, TorchScript freezing:
-    no measurable gain, bench/infer_speed.py)."""
+    no measurable gain, bench/infer_speed.py). amp "bf16": under bf16 autocast, outputs back in float32 (not
+    exact: bench/gpu_learner.py times it; evaluation stays float32)."""
     import torch
 
     model.eval().to(memory_format=torch.channels_last)
+    device_type = next(model.parameters()).device.type
 
     def run(img, coord, obj_index) -> dict:
-        with torch.inference_mode():
-            return model(img.contiguous(memory_format=torch.channels_last), coord, obj_index)
+        with torch.inference_mode(), torch.autocast(device_type, torch.bfloat16, enabled=amp == "bf16"):
+            out = model(img.contiguous(memory_format=torch.channels_last), coord, obj_index)
+        return {k: v.float() for k, v in out.items()}
     return run
 
 
@@ -316,10 +324,8 @@ class Predictor:
         "rho" hxw}} (maps absent from the model, e.g. the geometric baseline's flow, are 0/1). "flow" is in
         output-map pixels (an n x n map, n = input_res / 4): the network regresses it in those units, as
         reflow6d.data's flow targets are, so it is returned as predicted; times side / n for full-image pixels."""
-        import torch
-
         from .data import crop_for_inference
-        from .model import decode_pose, input_normalisation
+        from .model import input_normalisation
 
         if len(boxes) != len(obj_ids):
             raise ValueError("predict: one obj_id per box")
@@ -332,26 +338,34 @@ class Predictor:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise InputError("rgb", f"expected HxWx3 uint8, got {rgb.shape} {rgb.dtype}")
         t0 = time.perf_counter()
-        N, n = self.cfg.data.input_res, self.cfg.data.input_res // 4
         norm = input_normalisation(self.cfg.model)
-        crops = [crop_for_inference(rgb, b, N, self.cfg.data.pad_scale, norm) for b in boxes]
-        H, W = rgb.shape[:2]
-        coords = []
-        from .data import crop_pixel_to_image
+        crops = [crop_for_inference(rgb, b, self.cfg.data.input_res, self.cfg.data.pad_scale, norm) for b in boxes]
+        return self.predict_crops(crops, K, rgb.shape[1::-1], obj_ids, t0)
 
-        for _, c, s, _ in crops:
-            coords.append((crop_pixel_to_image(n, c, s) / np.array([W, H])).transpose(2, 0, 1))
+    def predict_crops(self, crops: list, K: np.ndarray, image_wh, obj_ids: list[int], t0: float | None = None
+                      ) -> list[dict]:
+        """`predict` from crops already cut (reflow6d.data.crop_for_inference's tuples, e.g. from a pack's test
+        windows) of one W x H image (`image_wh`). `t0`: when the image's work started (its time per box)."""
+        import torch
+
+        from .data import crop_pixel_to_image
+        from .model import decode_pose
+
+        t0 = time.perf_counter() if t0 is None else t0
+        n = self.cfg.data.input_res // 4
+        W, H = image_wh
+        coords = [(crop_pixel_to_image(n, c, s) / np.array([W, H])).transpose(2, 0, 1) for _, c, s, _ in crops]
         f = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32, device=self.device)  # noqa: E731
         img = f([c[0] for c in crops])
-        B = len(boxes)
+        B = len(crops)
         Kt = torch.as_tensor(np.asarray(K, np.float64), dtype=torch.float32, device=self.device).expand(B, 3, 3)
         out = self.network(img, f(coords), torch.tensor([self.obj_ids.index(int(o)) for o in obj_ids],
                                                         device=self.device))
         with torch.inference_mode():
             R, t = decode_pose(out, Kt, f([c[1] for c in crops]), f([c[3] for c in crops]),
                                f([np.float64(c[2]) for c in crops]), n, self.t_unit)
+        mask = out["mask"][:, 0].float().cpu().numpy()     # waits for the device: the time below is all of it
         dt = (time.perf_counter() - t0) / B
-        mask = out["mask"][:, 0].cpu().numpy()
         flow = (out["flow"].permute(0, 2, 3, 1).cpu().numpy() if "flow" in out      # output-map pixels
                 else np.zeros(mask.shape + (2,), np.float32))
         rho = out["rho"][:, 0].cpu().numpy() if "rho" in out else np.ones_like(mask)

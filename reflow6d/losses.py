@@ -6,9 +6,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from matting_render.geometry import rotation_angle_deg
-
 from .config import LossConfig
+from .geometry import rotation_angle_deg
 
 
 def _masked_l1(pred, gt, m):
@@ -35,12 +34,12 @@ class PoseLossContext:
     of the symmetry set (continuous symmetries sampled as GDR-Net's sym_infos, max_sym_disc_step)."""
 
     def __init__(self, models: list, max_sym_disc_step: float, device="cpu"):
-        from .metrics import get_symmetry_transformations
+        """`models`: one per object index, with .points (mm) and .info (reflow6d.data.ObjectModel)."""
+        from .data import symmetry_transformations
 
         self.points = torch.stack([torch.as_tensor(m.points / POINTS_UNIT, dtype=torch.float32)
                                    for m in models]).to(device)
-        self.syms = [torch.as_tensor(np.stack([s["R"] for s in get_symmetry_transformations(m.info,
-                                                                                            max_sym_disc_step)]),
+        self.syms = [torch.as_tensor(np.stack([s["R"] for s in symmetry_transformations(m, max_sym_disc_step)]),
                                      dtype=torch.float32).to(device) for m in models]
 
 
@@ -114,6 +113,6 @@ def rotation_errors_deg(R_pred, R_gt, obj_index, ctx: PoseLossContext) -> np.nda
     """Per sample: smallest rotation angle between R_pred and any symmetric version of R_gt (degrees)."""
     out = []
     for b in range(R_pred.shape[0]):
-        gts = (R_gt[b] @ ctx.syms[int(obj_index[b])]).detach().cpu().numpy()
-        out.append(rotation_angle_deg(R_pred[b].detach().cpu().numpy()[None], gts).min())
+        gts = (R_gt[b] @ ctx.syms[int(obj_index[b])]).detach().double()
+        out.append(float(rotation_angle_deg(R_pred[b].detach().double()[None], gts).min()))
     return np.asarray(out)

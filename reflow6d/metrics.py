@@ -11,19 +11,23 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import spatial
-
-from matting_render import geometry
 
 # ---------------------------------------------------------------------------------------------------- helpers
-# bop_toolkit_lib.misc's names and argument orders for matting_render.geometry's transform / project_posed.
+# bop_toolkit_lib.misc's transform_pts_Rt / project_pts. matting_render.geometry has the same two lines (transform,
+# project_posed), but it imports scipy at module level and this module must import without scipy: the learner
+# machine (docs/MODEL.md, "The learner on a GPU") scores from a packed file with torch, numpy and OpenCV only.
 
-transform_pts = geometry.transform          # (pts (n, 3), R, t) -> R X + t per row
+
+def transform_pts(pts, R, t) -> np.ndarray:
+    """x = R X + t for each row of pts (n, 3)."""
+    R, t = np.asarray(R, np.float64).reshape(3, 3), np.asarray(t, np.float64).reshape(1, 3)
+    return np.asarray(pts, np.float64) @ R.T + t
 
 
 def project_pts(pts, K, R, t) -> np.ndarray:
     """Pixel coordinates (n, 2) of model points; pixel centres at integers, exactly K @ x (OpenCV / BOP)."""
-    return geometry.project_posed(K, R, t, pts)
+    uvw = transform_pts(pts, R, t) @ np.asarray(K, np.float64).reshape(3, 3).T
+    return uvw[:, :2] / uvw[:, 2:3]
 
 
 def depth_to_dist(depth, K) -> np.ndarray:
@@ -99,8 +103,22 @@ def adi(R_e, t_e, R_g, t_g, pts) -> float:
     """ADI (ADD-S): mean distance from each GT-posed point to its nearest estimate-posed point (mm)."""
     pts_e = transform_pts(pts, R_e, t_e)
     pts_g = transform_pts(pts, R_g, t_g)
+    try:
+        from scipy import spatial
+    except ImportError:   # the learner machine: the same nearest neighbours by brute force, in blocks
+        return float(np.mean(np.concatenate([nearest_distances(pts_g[i:i + 1024], pts_e)
+                                             for i in range(0, len(pts_g), 1024)])))
     d, _ = spatial.cKDTree(pts_e).query(pts_g, k=1)
     return float(d.mean())
+
+
+def nearest_distances(queries, pts) -> np.ndarray:
+    """Distance from each query point (q, 3) to its nearest point of pts (n, 3), by brute force (|q|^2 - 2 q.p +
+    |p|^2 about the points' mean, where the cancellation costs no precision that matters)."""
+    c = pts.mean(axis=0)
+    queries, pts = queries - c, pts - c
+    d2 = (queries ** 2).sum(1)[:, None] - 2 * queries @ pts.T + (pts ** 2).sum(1)[None]
+    return np.sqrt(np.maximum(d2.min(axis=1), 0.0))
 
 
 def mssd(R_e, t_e, R_g, t_g, pts, syms) -> float:
@@ -199,6 +217,8 @@ def get_symmetry_transformations(model_info: dict, max_sym_disc_step: float = 0.
     sampled at i * 2 pi / ceil(pi / max_sym_disc_step), i = 0.. (identity included); every discrete one composed
     with every continuous sample: R = R_c R_d, t = R_c t_d + t_c.
     """
+    from matting_render import geometry  # scipy: a pack stores these transformations, the learner needs none
+
     trans_disc = [{"R": np.eye(3), "t": np.zeros((3, 1))}]
     for sym in model_info.get("symmetries_discrete", []) or []:
         m = np.asarray(sym, np.float64).reshape(4, 4)

@@ -1,8 +1,12 @@
-"""`reflow6d train`: Ranger, warm-up / flat / cosine schedule, checkpoints + resume, CSV + PNG log.
+"""Training (the `reflow6d train` command, reflow6d.commands): Ranger, warm-up / flat / cosine schedule, checkpoints
++ resume, CSV + PNG log, from a BOP folder or a pack (reflow6d.pack).
 
-The typed config is reflow6d.config. CPU by default, CUDA when present; under
-`torchrun --nproc_per_node N -m reflow6d.cli train ...` it runs DistributedDataParallel (one process per GPU, NCCL;
-gloo on CPU).
+The typed config is reflow6d.config. CPU by default, CUDA when present (`train.amp: bf16` autocasts the forward
+pass, `train.channels_last` runs NHWC convolutions); under `torchrun --nproc_per_node N -m reflow6d.cli train ...`
+(or `-m reflow6d.learner train`) it runs DistributedDataParallel: one process per GPU, NCCL (gloo on CPU), each
+process a 1/N share of every epoch at batch train.batch_size. No click, YAML or matplotlib needed here (the
+learner machine): the run's config.yaml is written as JSON (a YAML subset) without PyYAML, curves.png is skipped
+without matplotlib.
 """
 from __future__ import annotations
 
@@ -14,12 +18,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import click
-
 from matting_render import io
 from matting_render.errors import InputError
 
-from .config import ABLATIONS, Config, apply_ablations, check, load_config
+from .config import Config, apply_ablations, load_config  # noqa: F401 -- apply_ablations, load_config: re-exported
 
 
 def lr_factor(it: int, total: int, warmup_iters: int, warmup_factor: float, anneal_point: float) -> float:
@@ -40,13 +42,13 @@ def _setup_distributed(device_opt: str):
     import torch.distributed as dist
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world > 1:
+    if world > 1:   # torchrun: RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR / PORT in the environment
         local = int(os.environ.get("LOCAL_RANK", "0"))
         use_cuda = torch.cuda.is_available() and device_opt != "cpu"
-        dist.init_process_group("nccl" if use_cuda else "gloo")
         dev = torch.device(f"cuda:{local}" if use_cuda else "cpu")
-        if use_cuda:
+        if use_cuda:   # before the process group: NCCL binds each rank to the current device
             torch.cuda.set_device(dev)
+        dist.init_process_group("nccl" if use_cuda else "gloo")
         return dev, dist.get_rank(), world
     if device_opt == "auto":
         device_opt = "cuda" if torch.cuda.is_available() else "cpu"
@@ -62,8 +64,10 @@ def _seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
-def _make_loader(ds, tc, world: int, data_root):
-    """(loader, sampler): shuffled full batches; one process's share of the set under DDP."""
+def _make_loader(ds, tc, world: int, data_root, device=None):
+    """(loader, sampler): shuffled full batches; one process's share of the set under DDP. With data.num_workers,
+    worker processes (kept across epochs) prepare batches while the device steps; each draws its own
+    augmentation stream (CropDataset.rng: seeded from the worker's torch seed). Page-locked batches on CUDA."""
     import torch
 
     if world > 1:
@@ -72,8 +76,10 @@ def _make_loader(ds, tc, world: int, data_root):
         sampler = torch.utils.data.RandomSampler(ds, replacement=len(ds) < tc.batch_size,
                                                  num_samples=max(len(ds), tc.batch_size),
                                                  generator=torch.Generator().manual_seed(tc.seed))
+    workers = ds.cfg.num_workers
     loader = torch.utils.data.DataLoader(ds, batch_size=tc.batch_size, sampler=sampler, drop_last=True,
-                                         num_workers=ds.cfg.num_workers, persistent_workers=False)
+                                         num_workers=workers, persistent_workers=workers > 0,
+                                         pin_memory=getattr(device, "type", "cpu") == "cuda")
     if len(loader) == 0:  # DistributedSampler splits the set: each process needs one full batch
         raise InputError(data_root, f"{len(ds)} instances are fewer than {world} process(es) x batch "
                                     f"{tc.batch_size}; lower train.batch_size")
@@ -108,23 +114,40 @@ class _Run:
     objects: dict | None = None   # names and models_info fingerprint stored in checkpoints (save_checkpoint)
 
 
-def _build(data_root, obj_specs, cfg: Config, device, rank: int, world: int, ckpt_path: Path) -> _Run:
-    import torch
+def _dataset(data_root, obj_specs, cfg: Config, pack=None):
+    """(dataset, obj_ids): a BOP folder's, or a pack's (reflow6d.pack, already read) when `pack` is given."""
+    from .data import check_color_ops
+    from .model import input_normalisation
 
+    check_color_ops(cfg.data)
+    norm = input_normalisation(cfg.model)
+    if pack is not None:
+        from .pack import PackedDataset
+
+        pack.check_config(cfg)
+        obj_ids = pack.resolve_obj_ids(obj_specs)
+        return PackedDataset(pack, obj_ids, cfg.data, norm), obj_ids
     from matting_render.bop import resolve_obj_ids
 
     from .data import BOPMatteDataset
+
+    obj_ids = resolve_obj_ids(data_root, obj_specs)
+    return BOPMatteDataset(data_root, obj_ids, cfg.data, n_regions=cfg.model.n_regions, normalisation=norm), obj_ids
+
+
+def _build(data_root, obj_specs, cfg: Config, device, rank: int, world: int, ckpt_path: Path, pack=None) -> _Run:
+    import torch
+
     from .losses import PoseLossContext
-    from .model import ReFlow6D, input_normalisation
+    from .model import ReFlow6D
     from .ranger import Ranger
 
     tc = cfg.train
-    obj_ids = resolve_obj_ids(data_root, obj_specs)
-    ds = BOPMatteDataset(data_root, obj_ids, cfg.data, n_regions=cfg.model.n_regions,
-                         normalisation=input_normalisation(cfg.model))
-    loader, sampler = _make_loader(ds, tc, world, data_root)
+    ds, obj_ids = _dataset(data_root, obj_specs, cfg, pack)
+    loader, sampler = _make_loader(ds, tc, world, data_root, device)
+    layout = torch.channels_last if tc.channels_last else torch.contiguous_format
     model = ReFlow6D(cfg.model, cfg.data.input_res, len(obj_ids), [ds.models[o].xyz_min for o in obj_ids],
-                     [ds.models[o].xyz_size for o in obj_ids]).to(device, memory_format=torch.channels_last)
+                     [ds.models[o].xyz_size for o in obj_ids]).to(device, memory_format=layout)
     ctx = PoseLossContext([ds.models[o] for o in obj_ids], cfg.loss.max_sym_disc_step, device)
     optim = Ranger(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -141,11 +164,18 @@ def _wrap_distributed(run: _Run, world: int) -> None:
 
 
 def _write_run_config(out_dir: Path, cfg: Config) -> None:
-    import yaml
+    """config.yaml of the run: YAML, or JSON (which YAML parsers read as it is) where PyYAML is missing."""
+    try:
+        import yaml
+    except ImportError:
+        import json
 
+        text = json.dumps(cfg.to_dict(), indent=1) + "\n"
+    else:
+        text = yaml.safe_dump(cfg.to_dict(), sort_keys=False)
     out_dir.mkdir(parents=True, exist_ok=True)
     with io.atomic_target(out_dir / "config.yaml") as tmp:
-        tmp.write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+        tmp.write_text(text)
 
 
 # ------------------------------------------------------------------------------------------------ checkpoints
@@ -251,7 +281,11 @@ def _step(run: _Run, batch: dict) -> tuple[dict, dict]:
     from .data import T_UNIT
     from .losses import compute_losses
 
-    out = run.net(batch["img"].contiguous(memory_format=torch.channels_last), batch["coord"], batch["obj_index"])
+    tc = run.cfg.train
+    img = batch["img"].contiguous(memory_format=torch.channels_last) if tc.channels_last else batch["img"]
+    with torch.autocast(run.device.type, torch.bfloat16, enabled=tc.amp == "bf16"):
+        out = run.net(img, batch["coord"], batch["obj_index"])
+    out = {k: v.float() for k, v in out.items()}     # the losses in float32 (bf16: no gradient scaling needed)
     terms = compute_losses(out, batch, run.cfg.loss, run.ctx, T_UNIT)
     run.optim.zero_grad(set_to_none=True)
     terms["total"].backward()
@@ -299,17 +333,30 @@ def loss_balance(csv_path) -> dict[str, tuple[float, float]]:
             if k not in skip and rows[0][k] not in ("", None) and rows[-1][k] not in ("", None)}
 
 
+def _have_module(name: str) -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ValueError:   # in sys.modules as None: made unimportable
+        return False
+
+
 def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, progress: bool = True) -> dict:
-    """Train on DATASET/<cfg.data.split>; writes out_dir/{last.pt, log.csv, curves.png, config.yaml}.
-    Returns {"iteration", "checkpoint", "last": last logged row}."""
+    """Train on DATASET/<cfg.data.split>, or on a pack file's training windows (data_root a file: reflow6d.pack);
+    writes out_dir/{last.pt, log.csv, curves.png, config.yaml}. Returns {"iteration", "checkpoint", "last": last
+    logged row}."""
     from .infer import checkpoint_objects
-    from .plots import plot_training_log
+    from .pack import is_pack, read_pack
 
     out_dir = Path(out_dir)
+    pack = None
+    if is_pack(data_root):
+        pack = read_pack(data_root)
     device, rank, world = _setup_distributed(cfg.train.device)
     _seed_everything(cfg.train.seed + rank)
-    run = _build(data_root, obj_specs, cfg, device, rank, world, out_dir / "last.pt")
-    run.objects = checkpoint_objects(data_root, run.obj_ids)
+    run = _build(data_root, obj_specs, cfg, device, rank, world, out_dir / "last.pt", pack)
+    run.objects = pack.objects_record(run.obj_ids) if pack is not None else checkpoint_objects(data_root, run.obj_ids)
     csv_path = out_dir / "log.csv"
     start = _resume(run, csv_path) if resume and run.ckpt_path.is_file() else 0
     _wrap_distributed(run, world)
@@ -320,7 +367,9 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
     final = max(start, cfg.train.iterations)
     if rank == 0:
         save_checkpoint(run.ckpt_path, run.model, cfg, run.obj_ids, final, run.optim, run.sched, run.objects)
-        if csv_path.is_file():
+        if csv_path.is_file() and _have_module("matplotlib"):   # the learner machine has none: log.csv holds it
+            from .plots import plot_training_log
+
             plot_training_log(csv_path, out_dir / "curves.png")
     if world > 1:
         import torch.distributed as dist
@@ -329,44 +378,27 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
     return {"iteration": final, "checkpoint": str(run.ckpt_path), "last": last}
 
 
-@click.command("train")
-@click.option("--data", "data_root", required=True, type=click.Path(), help="BOP dataset folder with mattes.")
-@click.option("--obj", "objs", multiple=True, help="Object name or id (repeatable); default: every model.")
-@click.option("--config", "config_path", default="configs/reflow6d.yaml", show_default=True, type=click.Path(),
-              help="YAML config (model, data, loss, train sections, optional base: FILE; docs/CONFIG.md).")
-@click.option("--out", "out_dir", required=True, type=click.Path(), help="Run folder (last.pt, log.csv, curves.png).")
-@click.option("--iterations", type=int, default=None, help="Override train.iterations.")
-@click.option("--batch-size", type=int, default=None, help="Override train.batch_size.")
-@click.option("--device", default=None, help="auto (CUDA when present), cpu, cuda or cuda:N.")
-@click.option("--seed", type=int, default=None, help="Override train.seed.")
-@click.option("--resume/--no-resume", default=False, help="Continue from OUT/last.pt (model, optimiser, iteration).")
-@click.option("--ablation", multiple=True, type=click.Choice(ABLATIONS),
-              help="no_flow, no_rho, no_composite, or geometric (GDR-Net xyz baseline); repeatable.")
-@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
-              help="Override any config value (parsed as YAML; checked like the file's).")
-@click.option("--per-object", is_flag=True,
-              help="Train one model per object (as the authors' ReFlow6D code does) into OUT/<object name>/; "
-                   "default: one class-aware model for all objects (GDRNPP).")
-def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, device, seed, resume, ablation,
-              overrides, per_object):
-    """Train ReFlow6D on one or several objects of a BOP folder with refractive mattes."""
-    options = {"--iterations": ("train.iterations", iterations), "--batch-size": ("train.batch_size", batch_size),
-               "--device": ("train.device", device), "--seed": ("train.seed", seed)}
-    settings = [(f"{opt} {value}", key, value) for opt, (key, value) in options.items() if value is not None]
-    cfg = apply_ablations(load_config(config_path, overrides, settings), ablation)
-    if ablation:
-        check(cfg, " ".join(f"--ablation {a}" for a in ablation))
-    runs = [(list(objs), Path(out_dir))]
-    if per_object:
+def plan_runs(data_root, obj_specs, out_dir, per_object: bool = False) -> list[tuple[list, Path]]:
+    """[(object specs, run folder)] of a `train` command: one class-aware run, or one run per object into
+    OUT/<object name>/ (a dataset folder's or a pack's objects)."""
+    if not per_object:
+        return [(list(obj_specs), Path(out_dir))]
+    from .pack import is_pack, read_pack
+
+    if is_pack(data_root):
+        pack = read_pack(data_root)
+        names, obj_ids = pack.names, pack.resolve_obj_ids(obj_specs)
+    else:
         from matting_render.bop import object_names, resolve_obj_ids
 
-        names = object_names(data_root)
-        runs = [([str(o)], Path(out_dir) / names.get(o, f"obj_{o:06d}")) for o in resolve_obj_ids(data_root, objs)]
-    for obj_specs, run_dir in runs:
-        res = train(data_root, obj_specs, cfg, run_dir, resume=resume)
-        if int(os.environ.get("RANK", "0")) == 0:
-            balance = loss_balance(run_dir / "log.csv")
-            click.echo("loss terms, first -> last logged iteration: "
-                       + ", ".join(f"{k} {a:.4g} -> {b:.4g}" for k, (a, b) in balance.items()))
-            click.echo(f"wrote {res['checkpoint']} (iteration {res['iteration']}), {run_dir / 'log.csv'}, "
-                       f"{run_dir / 'curves.png'}")
+        names, obj_ids = object_names(data_root), resolve_obj_ids(data_root, obj_specs)
+    return [([str(o)], Path(out_dir) / names.get(o, f"obj_{o:06d}")) for o in obj_ids]
+
+
+def run_summary(res: dict, run_dir: Path) -> list[str]:
+    """What a `train` command prints after a run: the loss balance and the files written."""
+    balance = loss_balance(run_dir / "log.csv")
+    curves = f", {run_dir / 'curves.png'}" if (run_dir / "curves.png").is_file() else ""
+    return ["loss terms, first -> last logged iteration: "
+            + ", ".join(f"{k} {a:.4g} -> {b:.4g}" for k, (a, b) in balance.items()),
+            f"wrote {res['checkpoint']} (iteration {res['iteration']}), {run_dir / 'log.csv'}{curves}"]

@@ -16,8 +16,8 @@ from matting_render.geometry import rotation_about
 from matting_render.io import write_json, write_png
 from reflow6d import metrics as M
 from reflow6d.bop_results import read_results, results_filename, write_results
+from reflow6d.commands import evaluate_cmd
 from reflow6d.evaluate import (
-    evaluate_cmd,
     evaluate_estimates,
     load_detections,
     markdown_table,

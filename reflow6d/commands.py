@@ -1,0 +1,147 @@
+"""The click commands of `reflow6d train`, `evaluate` and `pack` (reflow6d.cli imports them lazily). The work is
+in train.py, evaluate.py and packer.py, which import without click (reflow6d.learner runs them without it)."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+from matting_render.errors import InputError
+
+from .config import ABLATIONS, apply_ablations, check, load_config
+from .evaluate import _check_box_noise, box_comparison, box_folder, evaluate_checkpoint, evaluate_pack
+from .train import plan_runs, run_summary, train
+
+RGB_CODECS = ("png", "jpeg")   # reflow6d.pack.RGB_CODECS, which imports torch: `--help` must not (tested)
+
+
+@click.command("train")
+@click.option("--data", "data_root", required=True, type=click.Path(),
+              help="BOP dataset folder with mattes, or a pack file (`reflow6d pack`).")
+@click.option("--obj", "objs", multiple=True, help="Object name or id (repeatable); default: every model.")
+@click.option("--config", "config_path", default="configs/reflow6d.yaml", show_default=True, type=click.Path(),
+              help="YAML config (model, data, loss, train sections, optional base: FILE; docs/CONFIG.md).")
+@click.option("--out", "out_dir", required=True, type=click.Path(), help="Run folder (last.pt, log.csv, curves.png).")
+@click.option("--iterations", type=int, default=None, help="Override train.iterations.")
+@click.option("--batch-size", type=int, default=None, help="Override train.batch_size.")
+@click.option("--device", default=None, help="auto (CUDA when present), cpu, cuda or cuda:N.")
+@click.option("--seed", type=int, default=None, help="Override train.seed.")
+@click.option("--resume/--no-resume", default=False, help="Continue from OUT/last.pt (model, optimiser, iteration).")
+@click.option("--ablation", multiple=True, type=click.Choice(ABLATIONS),
+              help="no_flow, no_rho, no_composite, or geometric (GDR-Net xyz baseline); repeatable.")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override any config value (parsed as YAML; checked like the file's).")
+@click.option("--per-object", is_flag=True,
+              help="Train one model per object (as the authors' ReFlow6D code does) into OUT/<object name>/; "
+                   "default: one class-aware model for all objects (GDRNPP).")
+def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, device, seed, resume, ablation,
+              overrides, per_object):
+    """Train ReFlow6D on one or several objects of a BOP folder with refractive mattes."""
+    options = {"--iterations": ("train.iterations", iterations), "--batch-size": ("train.batch_size", batch_size),
+               "--device": ("train.device", device), "--seed": ("train.seed", seed)}
+    settings = [(f"{opt} {value}", key, value) for opt, (key, value) in options.items() if value is not None]
+    cfg = apply_ablations(load_config(config_path, overrides, settings), ablation)
+    if ablation:
+        check(cfg, " ".join(f"--ablation {a}" for a in ablation))
+    for obj_specs, run_dir in plan_runs(data_root, objs, out_dir, per_object):
+        res = train(data_root, obj_specs, cfg, run_dir, resume=resume)
+        if int(os.environ.get("RANK", "0")) == 0:
+            for line in run_summary(res, run_dir):
+                click.echo(line)
+
+
+@click.command("evaluate")
+@click.option("--data", "data", required=True, type=click.Path(path_type=Path),
+              help="BOP dataset folder (models/, SPLIT/, camera.json, test_targets_bop19.json), or a pack file "
+                   "(`reflow6d pack`: its test crops, GT boxes; --split, --targets, --overlays do not apply).")
+@click.option("--split", default="test", show_default=True, help="Split folder to evaluate.")
+@click.option("--checkpoint", required=True, multiple=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Trained ReFlow6D checkpoint (.pt); its objects must match the dataset's models_info.json "
+                   "and objects.yaml (checkpoints that predate the check only get a warning). Repeatable: one "
+                   "checkpoint per object, as `reflow6d train --per-object` writes them.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Output folder: metrics.json, metrics.md, the BOP results CSV, overlays/.")
+@click.option("--detections", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="BOP detections JSON to take the boxes from (default: the GT visible boxes).")
+@click.option("--box-noise", "box_noise", type=click.FloatRange(min=0), multiple=True, metavar="SIGMA",
+              help="Jitter the GT visible boxes like a detector's, as the paper evaluates on detections: centre "
+                   "shifted by N(0, SIGMA) of the box size per axis, each side scaled by exp(N(0, SIGMA)), "
+                   "clipped to the image (a box left empty is a missed detection); 0: the GT boxes. Repeatable: "
+                   "with several values each is evaluated into its own subfolder of OUT (gt_boxes/, "
+                   "box_noise_SIGMA/) and OUT/boxes.md compares them; with one, OUT holds its files. Not with "
+                   "--detections.")
+@click.option("--box-seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of --box-noise: the same seed gives the same boxes (every SIGMA scales the same draws).")
+@click.option("--method", default="reflow6d", show_default=True, help="METHOD part of METHOD_DATASET-test.csv.")
+@click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
+@click.option("--runtime", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
+              help="The network in ONNX Runtime (onnx), PyTorch (torch) or auto, as `reflow6d predict --runtime`.")
+@click.option("--targets", "targets_filename", default="test_targets_bop19.json", show_default=True,
+              help="Targets file in the dataset folder (used for split 'test').")
+@click.option("--no-vsd", is_flag=True, help="Skip VSD (no depth renders); AR_VSD and AR are then not reported.")
+@click.option("--overlays", "n_overlays", default=20, show_default=True, help="Number of overlay images to write.")
+def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, method, device, runtime,
+                 targets_filename, no_vsd, n_overlays):
+    """Run ReFlow6D on a split and score it with the BOP toolkit's metrics (AR, ADD(-S), keypoint MAE)."""
+    noises = list(dict.fromkeys(float(x) for x in box_noise)) or [0.0]
+    _check_box_noise(detections, noises)
+    from .pack import is_pack
+
+    if is_pack(data):
+        if detections or any(noises):
+            raise InputError(data, "a pack holds the crops of the GT visible boxes: --detections and --box-noise "
+                                   "need the dataset folder")
+        _, paths = evaluate_pack(data, list(checkpoint), out, method, device, not no_vsd, runtime=runtime)
+        click.echo(paths["metrics_md"].read_text())
+        click.echo(f"wrote {paths['metrics_json']}, {paths['metrics_md']}, {paths['csv']}")
+        return
+    kw = {"detections": detections, "method": method, "device": device, "runtime": runtime,
+          "targets_filename": targets_filename, "vsd": not no_vsd, "n_overlays": n_overlays, "box_seed": box_seed}
+    if len(noises) == 1:
+        _, paths = evaluate_checkpoint(data, split, list(checkpoint), out, box_noise=noises[0], **kw)
+        click.echo(paths["metrics_md"].read_text())
+        click.echo(f"wrote {paths['metrics_json']}, {paths['metrics_md']}, {paths['csv']} and "
+                   f"{len(paths['overlays'])} overlays in {Path(out) / 'overlays'}")
+        return
+    rows = []
+    for noise in noises:
+        m, _ = evaluate_checkpoint(data, split, list(checkpoint), Path(out) / box_folder(noise), box_noise=noise,
+                                   **kw)
+        rows.append((noise, m))
+    md = Path(out) / "boxes.md"
+    from matting_render.io import atomic_target
+
+    with atomic_target(md) as tmp:
+        tmp.write_text(box_comparison(rows))
+    click.echo(md.read_text())
+    click.echo(f"wrote {md} and, per setting, metrics.json, metrics.md, the results CSV and overlays in "
+               + ", ".join(str(Path(out) / box_folder(n)) for n in noises))
+
+
+@click.command("pack")
+@click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The pack file to write (.npz).")
+@click.option("--obj", "objs", multiple=True, help="Object name or id (repeatable); default: every model.")
+@click.option("--config", "config_path", default="configs/reflow6d.yaml", show_default=True, type=click.Path(),
+              help="Training config whose data section shapes the crops (input_res, pad_scale, dzi_*, bbox_type, "
+                   "min_visib, split); training from the pack must agree with it.")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override a config value.")
+@click.option("--test-split", default="test", show_default=True,
+              help="Split whose GT-box crops `evaluate --data FILE` scores; '' for none.")
+@click.option("--targets", "targets_filename", default="test_targets_bop19.json", show_default=True,
+              help="Targets file in the dataset folder (used for split 'test').")
+@click.option("--rgb", "codec", type=click.Choice(RGB_CODECS), default="png", show_default=True,
+              help="How crops' RGB is stored: png (exact), jpeg (quality 95, smaller, not exact).")
+def pack_cmd(dataset, out, objs, config_path, overrides, test_split, targets_filename, codec):
+    """Pack a dataset's training and test crops into one compressed file that `train --data FILE` and
+    `evaluate --data FILE` read as they read the folder (docs/MODEL.md, the learner on a GPU)."""
+    from .packer import write_pack
+
+    cfg = load_config(config_path, overrides)
+    meta = write_pack(dataset, cfg, out, objs, test_split, codec, targets_filename)
+    mb = out.stat().st_size / 2 ** 20
+    click.echo(f"wrote {out} ({mb:.1f} MiB): {meta['train']['n']} training windows of {meta['train']['split']}, "
+               f"{meta['test']['n']} test crops of {meta['test']['split'] or 'no split'}, objects {meta['obj_ids']}, "
+               f"input_res {cfg.data.input_res}, RGB {codec}")
