@@ -1,14 +1,18 @@
 """Seconds per view with every output (RGB, depth, masks, xyz, matte) at TOD and Trans32K-6D resolution, with the
-time per stage, for the current recipe and the one before issue 13 (`--before`: one render per calibration frame,
-rho at a fixed sample count) in the same run. Writes a table and bench/results/render_dataset.json.
-Target: >= 1200 views an hour at TOD resolution on 2 cores.
+time per stage, for the current recipe and the one before it in the same run: for screen scenes the recipe before
+issue 13 (one render per calibration frame, rho at a fixed sample count), for tabletop scenes (issue 14: 3 glass
+objects, 3 distractors and their mattes per image) the RGB at 32 samples with the high-quality denoiser.
+Writes a table and bench/results/render_dataset.json (`--no-before`: the current recipe only); the file keeps the
+rows of configs not run this time.
+Targets on 2 cores: >= 1200 views an hour at TOD resolution, >= 400 for TOD tabletop images.
 
-    .venv/bin/python bench/render_dataset.py [--views 16] [--configs tod,trans32k6d] [--workers 1,2] [--no-before]
+    .venv/bin/python bench/render_dataset.py [--views 16] [--configs tod,trans32k6d,tod_tabletop] [--workers 1,2]
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import platform
 import shutil
@@ -24,8 +28,11 @@ from matting_render.dataset import render_dataset  # noqa: E402
 from matting_render.io import write_json  # noqa: E402
 
 # Before issue 13: one render per calibration frame, rho from the Glass BSDF alone at the configs' 32 samples.
-RECIPES = {"before issue 13": {"stack_frames": False, "rho_estimator": "glass", "rho_noise_threshold": 0.0,
-                               "rho_samples": 32}, "now": {}}
+# Tabletop before issue 14's speed work: 32 RGB samples, the high-quality denoiser.
+RECIPES = {"screen": {"before issue 13": {"stack_frames": False, "rho_estimator": "glass",
+                                          "rho_noise_threshold": 0.0, "rho_samples": 32}, "now": {}},
+           "tabletop": {"32 spp, high denoiser": {"rgb_samples": 32, "denoise_quality": "high"}, "now": {}}}
+TARGETS = {"tod": 1200, "tod_tabletop": 400}
 
 
 def bench_config(name: str, views: int, recipe: dict):
@@ -36,31 +43,36 @@ def bench_config(name: str, views: int, recipe: dict):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--views", type=int, default=16, help="images per run (train_pbr only)")
-    ap.add_argument("--configs", default="tod,trans32k6d")
+    ap.add_argument("--views", type=int, default=16, help="images per run (train_pbr only; tabletop: half)")
+    ap.add_argument("--configs", default="tod,trans32k6d,tod_tabletop")
     ap.add_argument("--workers", default="1,2", help="Blender processes at once, each with every core")
     ap.add_argument("--no-before", action="store_true", help="skip the recipe before issue 13")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "render_dataset.json"))
     args = ap.parse_args()
     rows = []
-    recipes = {k: v for k, v in RECIPES.items() if not (args.no_before and v)}
     for name in args.configs.split(","):
-        for recipe, overrides in recipes.items():
-            cfg = bench_config(name, args.views, overrides)
+        kind = load_config(REPO / "configs" / f"{name}.yaml").scene.kind
+        views = max(2, args.views // 2) if kind == "tabletop" else args.views
+        for recipe, overrides in RECIPES[kind].items():
+            if args.no_before and overrides:
+                continue
+            cfg = bench_config(name, views, overrides)
             for w in (int(x) for x in args.workers.split(",")):
                 tmp = Path(tempfile.mkdtemp(prefix=f"bench_{name}_{w}_"))
                 try:
                     res = render_dataset(cfg, tmp, workers=w, progress=False)   # the CLI's chunks
                 finally:
                     shutil.rmtree(tmp, ignore_errors=True)
-                spv = res["seconds"] / args.views
-                stages = {k: v / args.views for k, v in sorted(res["stage_s"].items())}
+                spv = res["seconds"] / views
+                stages = {k: v / views for k, v in sorted(res["stage_s"].items())}
                 rows.append({"config": name, "recipe": recipe, "width": cfg.camera.width,
-                             "height": cfg.camera.height, "workers": w, "views": args.views,
+                             "height": cfg.camera.height, "workers": w, "views": views,
                              "seconds": res["seconds"], "seconds_per_view": spv, "views_per_hour": 3600.0 / spv,
                              "stage_seconds_per_view": stages, "rgb_samples": cfg.render.rgb_samples,
-                             "rho_samples": cfg.render.rho_samples})
-                print(f"{name:11s} {recipe:16s} {cfg.camera.width}x{cfg.camera.height} workers {w}: {spv:6.2f} s/view "
+                             "rho_samples": cfg.render.rho_samples, "scene": kind,
+                             "objects_per_image": cfg.scene.objects_per_image[1],
+                             "distractors": cfg.scene.distractors[1]})
+                print(f"{name:13s} {recipe:21s} {cfg.camera.width}x{cfg.camera.height} workers {w}: {spv:6.2f} s/view "
                       f"({3600 / spv:6.0f} views/h)", flush=True)
     print("\n| config | recipe | resolution | workers | s / view | views / hour |")
     print("| --- | --- | --- | --- | --- | --- |")
@@ -74,8 +86,13 @@ def main():
     print("| --- |" + " --- |" * len(rows))
     for k in stages:
         print(f"| {k} | " + " | ".join(f"{r['stage_seconds_per_view'].get(k, 0.0):.3f}" for r in rows) + " |")
+    # rows of configs not run this time stay as the file had them (one bench run per config is enough)
+    ran = set(args.configs.split(","))
+    if Path(args.out).is_file():
+        rows = [r for r in json.loads(Path(args.out).read_text()).get("rows", []) if r["config"] not in ran] + rows
     write_json(args.out, {"machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
-                          "target_views_per_hour_tod": 1200, "rows": rows})
+                          "target_views_per_hour_tod": TARGETS["tod"], "targets_views_per_hour": TARGETS,
+                          "rows": rows})
     print(f"wrote {args.out}")
 
 

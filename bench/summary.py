@@ -62,6 +62,16 @@ def dataset_rows(d: dict) -> list:
         out.append((f"3. views / hour, {config} {best['width']}x{best['height']}, every output "
                     f"(workers {best['workers']})", issue, before[0]["views_per_hour"], best["views_per_hour"],
                     target, best["views_per_hour"] >= 1200 if config == "tod" else None))
+    tabletop = [r for r in d["rows"] if r["config"] == "tod_tabletop"]   # issue 14
+    before = [r for r in tabletop if r["recipe"] != "now"]
+    now = [r for r in tabletop if r["recipe"] == "now"]
+    if now:
+        best = max(now, key=lambda r: r["views_per_hour"])
+        out.append((f"issue 14: views / hour, tod_tabletop {best['width']}x{best['height']}, "
+                    f"{best['objects_per_image']} glass + {best['distractors']} distractors and their mattes "
+                    f"(workers {best['workers']})", None,
+                    max(r["views_per_hour"] for r in before) if before else None, best["views_per_hour"], ">= 400",
+                    best["views_per_hour"] >= 400))
     return out
 
 
