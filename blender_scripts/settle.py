@@ -58,7 +58,7 @@ def settle_world(bodies_job: list, s: float, frames: int) -> dict:
     bpy.ops.rigidbody.world_add()
     world = scene.rigidbody_world
     world.substeps_per_frame = 10
-    world.solver_iterations = 30
+    world.solver_iterations = 15
     world.point_cache.frame_start, world.point_cache.frame_end = 1, frames
     table = bc.link_object(scene, "table", bc.mesh_data("table", *box_arrays(s, s, TABLE_DEPTH_MM)))
     # Bullet's box is centred on the object's origin: the mesh is centred, the object lowered by half its depth

@@ -243,12 +243,14 @@ def _score_object(scores: _Scores, image: _ImageView, obj_id: int, candidates: l
         scores.groups[k].append({"obj_id": obj_id, "errs": errs[k], "gt_valid": gt_valid})
     for j in range(len(vsd_taus)):
         scores.vsd_groups[j].append({"obj_id": obj_id, "errs": vsd_errs[j], "gt_valid": gt_valid})
-    scores.pairs += _pair_records(image, obj_id, gt_valid, errs, stats)
+    scores.pairs += _pair_records(image, obj_id, gt_valid, errs, stats, vsd_errs)
 
 
-def _pair_records(image: _ImageView, obj_id: int, gt_valid: dict, errs: dict, stats: dict) -> list[dict]:
+def _pair_records(image: _ImageView, obj_id: int, gt_valid: dict, errs: dict, stats: dict,
+                  vsd_errs: list = ()) -> list[dict]:
     """One record per valid GT, with the errors of the estimate paired with it (greedy by score, nearest in
-    translation, any size; est_id -1 and no errors when none is left) for the error statistics."""
+    translation, any size; est_id -1 and no errors when none is left) for the error statistics and per-target
+    scores (bench/ablation.py's bootstrap): normalised AD, MSSD, MSPD and, with depth, VSD per tau."""
     paired = {m["gt_id"]: m["est_id"] for m in M.match_poses(errs["te"], float("inf"), gt_valid)}
     records = []
     for g, ok in gt_valid.items():
@@ -262,6 +264,10 @@ def _pair_records(image: _ImageView, obj_id: int, gt_valid: dict, errs: dict, st
             rec.update(re_deg=x["re"], te_mm=x["te"], tz_mm=x["tz"], keypoint_mae_px=x["kp"])
             for k in ("ad", "mssd", "mspd"):
                 rec[f"{k}_norm"] = next(r["errors"][g] for r in errs[k] if r["est_id"] == eid)
+            vsd = [next((r["errors"][g] for r in per_tau if r["est_id"] == eid and g in r["errors"]), None)
+                   for per_tau in vsd_errs]
+            if vsd and None not in vsd:
+                rec["vsd"] = vsd
         records.append(rec)
     return records
 
