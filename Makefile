@@ -12,7 +12,7 @@ SPLIT   ?=
 RUN     ?= runs/$(DATASET)
 APT_LIBS := libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libsm6 libgl1 libxxf86vm1 libegl1 libglib2.0-0
 
-.PHONY: setup test lint test-fast demo render annotate train eval crosscheck bench clean
+.PHONY: setup setup-dev test lint test-fast demo render annotate train eval crosscheck bench ablation clean
 
 setup: $(STAMP)
 
@@ -23,6 +23,10 @@ $(STAMP): requirements.txt pyproject.toml scripts/setup_system.sh
 	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 	$(PY) -c "import bpy, mitsuba, torch, cv2, OpenEXR, trimesh; print('setup ok: bpy', bpy.app.version_string, 'torch', torch.__version__)"
 	touch $(STAMP)
+
+# dev dependencies for studies (bench/ablation.py), not needed by the tests
+setup-dev: setup
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements-dev.txt "numpy==1.26.4"
 
 LIBRARY := matting_render reflow6d blender_scripts
 
@@ -68,6 +72,10 @@ bench: setup
 	$(PY) bench/infer_speed.py
 	$(PY) bench/train_speed.py
 	$(PY) bench/summary.py
+
+# the powered ablation study (issue 15): resumable, hours on the CPU; `make ablation REPORT=1` tabulates the ledger
+ablation: setup-dev
+	$(PY) bench/ablation.py $(if $(REPORT),--report)
 
 clean:
 	rm -rf demo_out demo_report .pytest_cache
