@@ -5,6 +5,7 @@ DATASET ?= demo
 OUT     ?= data/$(DATASET)
 VIEWS   ?=
 WORKERS ?= 2
+DEVICE  ?= auto
 MODELS_DIR ?=
 OBJ     ?=
 BOP     ?=
@@ -46,12 +47,12 @@ demo: setup
 	$(PY) -m reflow6d.demo --out demo_out --report demo_report
 
 render: setup
-	$(PY) -m matting_render.cli render --config configs/$(DATASET).yaml --out $(OUT) --workers $(WORKERS) $(if $(VIEWS),--views $(VIEWS)) $(if $(MODELS_DIR),--models-dir $(MODELS_DIR)) --resume
+	$(PY) -m matting_render.cli render --config configs/$(DATASET).yaml --out $(OUT) --workers $(WORKERS) --device $(DEVICE) $(if $(VIEWS),--views $(VIEWS)) $(if $(MODELS_DIR),--models-dir $(MODELS_DIR)) --resume
 
 # mattes for the GT poses of an existing BOP dataset: make annotate BOP=data/tod SPLIT=test [WORKERS=4]
 annotate: setup
 	$(if $(BOP),,$(error give BOP=DATASET_FOLDER))$(if $(SPLIT),,$(error give SPLIT=NAME))
-	$(PY) -m matting_render.cli annotate $(BOP) --split $(SPLIT) --workers $(WORKERS) $(if $(MODELS_DIR),--models-dir $(MODELS_DIR)) --resume
+	$(PY) -m matting_render.cli annotate $(BOP) --split $(SPLIT) --workers $(WORKERS) --device $(DEVICE) $(if $(MODELS_DIR),--models-dir $(MODELS_DIR)) --resume
 
 crosscheck: setup
 	$(PY) -m matting_render.cli crosscheck $(OUT) --report $(OUT)/crosscheck.json

@@ -25,6 +25,7 @@ sys.path.insert(0, str(REPO))
 
 from matting_render.config import load_config  # noqa: E402
 from matting_render.dataset import render_dataset  # noqa: E402
+from matting_render.devices import DEVICE_CHOICES, choose_device_or_exit  # noqa: E402
 from matting_render.io import write_json  # noqa: E402
 
 # Before issue 13: one render per calibration frame, rho from the Glass BSDF alone at the configs' 32 samples.
@@ -48,7 +49,9 @@ def main():
     ap.add_argument("--workers", default="1,2", help="Blender processes at once, each with every core")
     ap.add_argument("--no-before", action="store_true", help="skip the recipe before issue 13")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "render_dataset.json"))
+    ap.add_argument("--device", choices=DEVICE_CHOICES, default="auto", help="Cycles device (docs/RENDERING.md)")
     args = ap.parse_args()
+    device = choose_device_or_exit(args.device)
     rows = []
     for name in args.configs.split(","):
         kind = load_config(REPO / "configs" / f"{name}.yaml").scene.kind
@@ -60,7 +63,7 @@ def main():
             for w in (int(x) for x in args.workers.split(",")):
                 tmp = Path(tempfile.mkdtemp(prefix=f"bench_{name}_{w}_"))
                 try:
-                    res = render_dataset(cfg, tmp, workers=w, progress=False)   # the CLI's chunks
+                    res = render_dataset(cfg, tmp, workers=w, progress=False, device=device)   # the CLI's chunks
                 finally:
                     shutil.rmtree(tmp, ignore_errors=True)
                 spv = res["seconds"] / views
@@ -71,7 +74,7 @@ def main():
                              "stage_seconds_per_view": stages, "rgb_samples": cfg.render.rgb_samples,
                              "rho_samples": cfg.render.rho_samples, "scene": kind,
                              "objects_per_image": cfg.scene.objects_per_image[1],
-                             "distractors": cfg.scene.distractors[1]})
+                             "distractors": cfg.scene.distractors[1], "device": device})
                 print(f"{name:13s} {recipe:21s} {cfg.camera.width}x{cfg.camera.height} workers {w}: {spv:6.2f} s/view "
                       f"({3600 / spv:6.0f} views/h)", flush=True)
     print("\n| config | recipe | resolution | workers | s / view | views / hour |")

@@ -11,6 +11,7 @@ Flow error is measured against the exact refraction through a sphere; rho error 
 Fresnel branch of the sphere, and for the bottle against a 1024-sample Glass BSDF render.
 
     .venv/bin/python bench/render_matte.py [--out bench/results/render_matte.json] [--no-published]
+        [--device auto|cpu|cuda|optix]
 """
 from __future__ import annotations
 
@@ -33,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from matting_render.analytic import sphere_refraction, sphere_rho  # noqa: E402
 from matting_render.baseline import decode_fixed_threshold  # noqa: E402
 from matting_render.decode import decode_folder, read_frame  # noqa: E402
+from matting_render.devices import DEVICE_CHOICES, choose_device_or_exit  # noqa: E402
 from matting_render.graycode import CodeSpace  # noqa: E402
 from matting_render.io import read_json  # noqa: E402
 from matting_render.models import centre, procedural  # noqa: E402
@@ -85,12 +87,12 @@ def rho_errors(matte, truth_rho, truth_mask):
             "rho_p99_abs": float(np.percentile(np.abs(e), 99))}
 
 
-def measure(name, recipe, view, threads, truth=None, truth_rho=None):
+def measure(name, recipe, view, threads, truth=None, truth_rho=None, device="cpu"):
     """One recipe on one mesh: steady-state seconds (3 views in one process, the mean of views 2-3: the first
     pays the mesh import and BVH build, as in a dataset render) per frame kind, decode, errors."""
     n = 1 if recipe == "published" else 3
     t0 = time.perf_counter()
-    infos = render_calibration([view] * n, threads=threads)
+    infos = render_calibration([view] * n, threads=threads, device=device)
     wall = time.perf_counter() - t0
     steady = infos[1:] or infos
     kinds = {k: float(np.mean([i["stage_s"].get(k, 0.0) for i in steady]))
@@ -136,7 +138,9 @@ def main():
     ap.add_argument("--out", default="bench/results/render_matte.json")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--no-published", action="store_true", help="skip the published recipe (3 minutes)")
+    ap.add_argument("--device", choices=DEVICE_CHOICES, default="auto", help="Cycles device (docs/RENDERING.md)")
     args = ap.parse_args()
+    device = choose_device_or_exit(args.device)
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_matte_") as tmp:
         tmp = Path(tmp)
@@ -157,11 +161,11 @@ def main():
             else:   # no exact rho for the bottle: the Glass BSDF at 1024 samples
                 ref = dataclasses.replace(views["before issue 13"], out_dir=str(tmp / name / "ref"),
                                           rho_samples=1024)
-                render_calibration([ref], threads=args.threads)
+                render_calibration([ref], threads=args.threads, device=device)
                 ref_matte = decode_folder(ref.out_dir)
                 truth_rho = (ref_matte.rho, ref_matte.mask)
             mine = {recipe: measure(name, recipe, view, args.threads, truth if name == "sphere" else None,
-                                    truth_rho) for recipe, view in views.items()}
+                                    truth_rho, device) for recipe, view in views.items()}
             for r in mine.values():
                 if "published" in mine:
                     r["speedup_vs_published"] = mine["published"]["view_s"] / r["view_s"]
@@ -172,7 +176,8 @@ def main():
     machine = {"cpu_count": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"width": W, "height": H, "machine": machine, "rows": rows, "table": table_md}, indent=2))
+    out.write_text(json.dumps({"width": W, "height": H, "device": device, "machine": machine, "rows": rows,
+                               "table": table_md}, indent=2))
     print(f"wrote {out}")
 
 

@@ -16,6 +16,7 @@ import bpy
 import numpy as np
 
 # The scripts put the repository on sys.path.
+from matting_render.devices import DEVICE_SETTINGS
 from matting_render.errors import InputError
 from matting_render.geometry import project, transform
 from matting_render.graycode import CodeSpace, pattern_1d
@@ -73,13 +74,15 @@ DENOISE_QUALITY = {"high": ("ACCURATE", "HIGH"), "balanced": ("ACCURATE", "BALAN
 
 
 def setup_cycles(scene, samples: int = 1, threads: int = 0, denoise: bool = False, exact_pixels: bool = True,
-                 max_bounces: int = 32, seed: int = 0, russian_roulette: bool = False, denoise_quality: str = "high"):
-    """Cycles on CPU. exact_pixels: every sample of a pixel is the ray through its centre (point sampling).
+                 max_bounces: int = 32, seed: int = 0, russian_roulette: bool = False, denoise_quality: str = "high",
+                 device: str = "cpu"):
+    """Cycles on `device` (cpu, cuda, optix: apply_device). exact_pixels: every sample of a pixel is the ray through
+    its centre (point sampling).
     russian_roulette: let Cycles end dim paths early (faster, noisier; for RGB images, not ground truth).
     denoise_quality: see DENOISE_QUALITY (fast: 1280x720 in ~0.1 s on 2 cores, high: ~6 s)."""
     scene.render.engine = "CYCLES"
+    apply_device(scene, device, threads)
     c = scene.cycles
-    c.device = "CPU"
     c.samples = samples
     c.use_adaptive_sampling = False
     c.use_denoising = denoise
@@ -107,16 +110,45 @@ def setup_cycles(scene, samples: int = 1, threads: int = 0, denoise: bool = Fals
     c.sample_clamp_direct = 0.0
     c.sample_clamp_indirect = 0.0
     c.use_light_tree = True
-    scene.render.use_persistent_data = True
     scene.render.film_transparent = False
     scene.view_settings.view_transform = "Standard"
     scene.view_settings.look = "None"
     scene.view_settings.exposure = 0.0
     scene.view_settings.gamma = 1.0
+    scene.render.resolution_percentage = 100
+
+
+def apply_device(scene, device: str, threads: int = 0) -> None:
+    """matting_render.devices.DEVICE_SETTINGS[device] on `scene`. A GPU is set per scene because
+    read_factory_settings (reset_scene) resets Cycles' preferences; only that type's devices are enabled (no CPU
+    beside them), and none found is an InputError: Cycles itself would fall back to the CPU without a word."""
+    s = DEVICE_SETTINGS[device]
+    c = scene.cycles
+    c.tile_size = s.tile_size
+    c.denoising_use_gpu = s.denoise_on_gpu
+    scene.render.use_persistent_data = s.persistent_data
     scene.render.threads_mode = "FIXED" if threads else "AUTO"
     if threads:
         scene.render.threads = threads
-    scene.render.resolution_percentage = 100
+    if s.cycles_type == "NONE":
+        c.device = "CPU"
+        return
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    try:
+        prefs.compute_device_type = s.cycles_type
+    except TypeError:    # not among the enum's items: this Blender build lacks the back end
+        raise InputError("--device", f"{device}: this Blender has no {s.cycles_type} back end") from None
+    gpus = [d for d in prefs.get_devices_for_type(s.cycles_type) if d.type == s.cycles_type]
+    if not gpus:
+        raise InputError("--device", f"{device}: Cycles finds no {s.cycles_type} device; use --device cpu")
+    for d in prefs.devices:
+        d.use = d.type == s.cycles_type
+    c.device = "GPU"
+
+
+def job_hardware(job: dict) -> dict:
+    """The job's Cycles threads and (resolved) device, as setup_cycles' keyword arguments."""
+    return {"threads": int(job["threads"]), "device": job.get("device", "cpu")}
 
 
 def setup_camera(scene, K, width: int, height: int, clip_end_m: float = 100.0):

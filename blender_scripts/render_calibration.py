@@ -1,9 +1,10 @@
 """Gray-code calibration renders inside Blender (run by matting_render.render as a subprocess).
 
-Job: {"views": [MatteView as dict, ...], "threads": N}, each view rebuilt into a `matting_render.render.MatteView`.
-Per view it writes a frame folder (docs/FORMATS.md): code frames rendered with a refraction-only BSDF at 1 sample
-(one exact ray per pixel centre), white and black frames, the silhouette from the object-index pass, and the rho
-frame: a Glass BSDF in front of a white screen at many samples (Cycles' adaptive sampling stops converged pixels).
+Job: {"views": [MatteView as dict, ...], "threads": N, "device": D}, each view rebuilt into a
+`matting_render.render.MatteView`. Per view it writes a frame folder (docs/FORMATS.md): code frames rendered with a
+refraction-only BSDF at 1 sample (one exact ray per pixel centre), white and black frames, the silhouette from the
+object-index pass, and the rho frame: a Glass BSDF in front of a white screen at many samples (Cycles' adaptive
+sampling stops converged pixels).
 The scene is built once. The code, white and black frames come from one render (`stacked`, the default): a stack
 of see-through screen layers, one per frame, each emitting into its own light group (`bcommon.ScreenStack`);
 unstacked, one render per frame, swapping the screen's texture images.
@@ -36,9 +37,9 @@ BOUNCE_SETTINGS = ("max_bounces", "transmission_bounces", "glossy_bounces", "tra
 class Stage:
     """What every view shares: the scene and screen, one object per mesh file, one material per glass recipe."""
 
-    def __init__(self, threads: int):
+    def __init__(self, hw: dict):
         self.scene = bc.reset_scene()
-        bc.setup_cycles(self.scene, samples=1, threads=threads)
+        bc.setup_cycles(self.scene, samples=1, **hw)
         bc.enable_passes(self.scene, object_index=True)
         self.screen = bc.Screen(self.scene)
         self.stack = bc.ScreenStack(self.scene)
@@ -202,6 +203,7 @@ def render_view(stage: Stage, view: MatteView) -> dict:
     obj, tm = stage.show_object(view)
     for attr in BOUNCE_SETTINGS:
         setattr(stage.scene.cycles, attr, view.max_bounces)
+    stage.scene.cycles.seed = view.seed
     cs = CodeSpace(W, H, view.subpixel, view.margin, view.code_kind)
     stage.screen.place(view.K, cs, view.screen_depth)   # the stack places its own layers
     roi = roi_of(view, np.asarray(tm.vertices))
@@ -217,7 +219,7 @@ def render_view(stage: Stage, view: MatteView) -> dict:
 
 def main(job):
     views = [from_dict(MatteView, v, f"views[{i}]") for i, v in enumerate(job["views"])]  # all checked first
-    stage = Stage(int(job["threads"]))
+    stage = Stage(bc.job_hardware(job))
     return {"views": [render_view(stage, v) for v in views]}
 
 

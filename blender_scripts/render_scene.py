@@ -1,6 +1,6 @@
 """Per-image dataset renders inside Blender (run by matting_render.dataset as a subprocess).
 
-Job: {"images": [SceneImage as dict, ...], "threads": N}, each image rebuilt into a
+Job: {"images": [SceneImage as dict, ...], "threads": N, "device": D}, each image rebuilt into a
 `matting_render.render.SceneImage`; per image it writes `out_dir/raw.npz` with
   rgb       HxWx3 float32, linear: the glass objects (Glass BSDF) and distractors in front of the background
             screen, random point lights and world colour, `rgb_samples` samples, optional denoising;
@@ -284,12 +284,12 @@ def add_bodies(scene, img: SceneImage, cache):
     return bodies, boxes
 
 
-def render_data(scene, img: SceneImage, bodies, boxes, roi, out: Path, threads, hide_for_amodal=()) -> dict:
+def render_data(scene, img: SceneImage, bodies, boxes, roi, out: Path, hw: dict, hide_for_amodal=()) -> dict:
     """index / position of the whole scene and, with several bodies or a table (`hide_for_amodal`), of each
     instance alone (amodal)."""
     W, H = img.width, img.height
     # One exact ray per pixel centre; first-hit passes need no bounces.
-    bc.setup_cycles(scene, samples=1, threads=threads, exact_pixels=True, max_bounces=0)
+    bc.setup_cycles(scene, samples=1, exact_pixels=True, max_bounces=0, **hw)
     bc.enable_passes(scene, object_index=True, position=True)
     bc.set_border(scene, roi, W, H)
     idx, pos = data_passes(scene, bc.render_exr(scene, out / "data.exr"))
@@ -308,11 +308,11 @@ def render_data(scene, img: SceneImage, bodies, boxes, roi, out: Path, threads, 
     return arrays
 
 
-def render_rgb(scene, img: SceneImage, roi, out: Path, threads) -> np.ndarray:
+def render_rgb(scene, img: SceneImage, roi, out: Path, hw: dict) -> np.ndarray:
     """Many samples, a smooth pixel filter, denoised; the ROI pasted into the background image."""
-    bc.setup_cycles(scene, samples=img.rgb_samples, threads=threads, exact_pixels=False, denoise=img.denoise,
+    bc.setup_cycles(scene, samples=img.rgb_samples, exact_pixels=False, denoise=img.denoise,
                     max_bounces=img.max_bounces, seed=img.seed, russian_roulette=True,
-                    denoise_quality=img.denoise_quality)
+                    denoise_quality=img.denoise_quality, **hw)
     # The light tree pays off for many lights and emissive meshes (the screen); a table's few area lights and
     # sky render 30 % faster without it
     scene.cycles.use_light_tree = img.tabletop is None
@@ -343,7 +343,7 @@ def remove_objects(objects, keep=()) -> None:
             bpy.data.lights.remove(data)
 
 
-def render_image(scene, img: SceneImage, cache, threads) -> dict:
+def render_image(scene, img: SceneImage, cache, hw: dict) -> dict:
     """Renders one image into out_dir/raw.npz; returns the seconds per stage (background, bodies, passes, rgb,
     write)."""
     clock = [time.perf_counter()]
@@ -362,10 +362,10 @@ def render_image(scene, img: SceneImage, cache, threads) -> dict:
     # background image itself (index 0, no position). A tabletop image is rendered whole.
     roi = [0, 0, img.width, img.height] if img.tabletop else union_roi(boxes, img.width, img.height)
     stage_s["bodies"] = lap()
-    arrays = render_data(scene, img, bodies, boxes, roi, out, threads, hide_for_amodal=lights[:1]
+    arrays = render_data(scene, img, bodies, boxes, roi, out, hw, hide_for_amodal=lights[:1]
                          if img.tabletop else [])
     stage_s["passes"] = lap()
-    arrays["rgb"] = render_rgb(scene, img, roi, out, threads)
+    arrays["rgb"] = render_rgb(scene, img, roi, out, hw)
     stage_s["rgb"] = lap()
     np.savez(out / "raw.npz", **arrays)
     for name in ["data.exr", "rgb.exr"] + [f"amodal_{k}.exr" for k in range(len(img.objects))]:
@@ -378,13 +378,13 @@ def render_image(scene, img: SceneImage, cache, threads) -> dict:
 
 def main(job):
     images = [from_dict(SceneImage, d, f"images[{i}]") for i, d in enumerate(job["images"])]  # all checked first
-    threads = int(job["threads"])
+    hw = bc.job_hardware(job)   # Cycles threads and device
     scene = bc.reset_scene()
     cache = {}
     results = []
     for img in images:
         t0 = time.perf_counter()
-        stage_s = render_image(scene, img, cache, threads)
+        stage_s = render_image(scene, img, cache, hw)
         results.append({"out_dir": img.out_dir, "seconds": time.perf_counter() - t0, "stage_s": stage_s})
     return {"images": results, "blender": bpy.app.version_string}
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from . import bop
 from .config import RenderConfig, SceneConfig
+from .devices import DEVICE_CHOICES, DEVICE_HELP, choose_device
 from .errors import InputError
 from .models import check_watertight, closed_surface, open_edge_count
 from .render import DEFAULT_WORKERS
@@ -287,8 +288,8 @@ def drop_temporaries(unit: Unit) -> None:
 class Annotator:
     """Renders and writes chunks of units of one dataset; thread-safe (all state per call)."""
 
-    def __init__(self, root, models: dict[int, Model], opts: Options, threads: int):
-        self.root, self.models, self.opts, self.threads = Path(root), models, opts, threads
+    def __init__(self, root, models: dict[int, Model], opts: Options, threads: int, device: str = "cpu"):
+        self.root, self.models, self.opts, self.threads, self.device = Path(root), models, opts, threads, device
 
     def jobs(self, unit: Unit, work: Path):
         """The unit's SceneImage (data passes of its objects; the 1-sample RGB is not used) and one MatteView per
@@ -324,7 +325,7 @@ class Annotator:
             images.append(image)
             views += unit_views
         jobs = units[0].work(self.root) / "jobs"   # removed with the first unit's work folder
-        res = render_chunk(images, views, threads=self.threads, work_dir=jobs)
+        res = render_chunk(images, views, threads=self.threads, work_dir=jobs, device=self.device)
         per = (time.perf_counter() - t0) / sum(len(u.instances) for u in units)
         return [self.write_unit(u, res.get("blender", ""), per) for u in units]
 
@@ -368,7 +369,7 @@ class Annotator:
         write_png(inst.path("mask_matte"), matte.mask.astype(np.uint8) * 255)
         m = self.models[inst.obj_id]
         rfa = rfa_entry(inst.obj_id, screen, m.ior, man, matte, self.opts.rho_samples, blender,
-                        crease_deg=self.opts.crease_deg)
+                        crease_deg=self.opts.crease_deg, device=self.device)
         rfa["annotate"] = {"model": relative(m.file, self.root), "repair": m.repair,
                            "screen": (f"bounding sphere + {self.opts.screen_offset_mm:g} mm"
                                       if self.opts.screen_depth_mm is None else "fixed")}
@@ -511,10 +512,12 @@ def prepare(root: Path, split: str, opts: Options, obj_ids, min_visib, shard, re
 def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, min_visib=None,
                      workers: int = DEFAULT_WORKERS,
                      shard: tuple[int, int] = (0, 1), resume: bool = False, chunk: int | None = None,
-                     report=None, progress: bool = True) -> dict:
-    """Annotate (the shard's part of) one split; returns counts, timing and the report rows of its units."""
+                     report=None, progress: bool = True, device: str = "auto") -> dict:
+    """Annotate (the shard's part of) one split on `device` (devices.DEVICE_CHOICES); returns counts, timing and
+    the report rows of its units."""
     from .dataset import chunked, run_chunks, worker_threads
 
+    device = choose_device(device)     # before the first write: a GPU that is not there is one line, exit 2
     root = Path(root)
     report = Path(report) if report else root / REPORT
     units, todo, run, models = prepare(root, split, opts, obj_ids, min_visib, shard, resume)
@@ -523,7 +526,7 @@ def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, 
         write_repaired(models)
         for u in todo:
             drop_temporaries(u)
-        annotator = Annotator(root, models, opts, worker_threads(workers))
+        annotator = Annotator(root, models, opts, worker_threads(workers), device)
         seconds = run_chunks(annotator.render_chunk, chunked(todo, workers, chunk), workers, f"annotate {split}",
                              "inst", progress, weight=lambda c: sum(len(u.instances) for u in c))
         rows = rebuild(root, split, report)
@@ -536,7 +539,7 @@ def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, 
     mine = {(i.split, i.scene_id, i.im_id, i.gt_index) for u in units for i in u.instances}
     rows = [r for r in rows if (r["split"], r["scene_id"], r["im_id"], r["gt_index"]) in mine]
     return {"rendered": sum(len(u.instances) for u in todo), "seconds": seconds, "rows": rows, "report": report,
-            "repaired": {m.obj_id: m.repair for m in models.values() if m.repair}}
+            "repaired": {m.obj_id: m.repair for m in models.values() if m.repair}, "device": device}
 
 
 @click.command("annotate")
@@ -569,8 +572,10 @@ def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, 
 @click.option("--min-iou", type=click.FloatRange(0.0, 1.0), default=None,
               help="Exit 1 when an instance's silhouette IoU with mask/ is below this (after writing everything).")
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help=f"[default: DATASET/{REPORT}]")
+@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True, help=DEVICE_HELP)
 def annotate_cmd(dataset, split, models_dir, obj_ids, min_visib, screen_offset_mm, screen_depth_mm, ior,
-                 rho_samples, code_margin, crease_deg, workers, shard, resume, chunk, repair, min_iou, report):
+                 rho_samples, code_margin, crease_deg, workers, shard, resume, chunk, repair, min_iou, report,
+                 device):
     """Refractive mattes (flow, rho, xyz, mask_matte) for the GT poses of an existing BOP dataset."""
     from .dataset import parse_shard
 
@@ -580,7 +585,7 @@ def annotate_cmd(dataset, split, models_dir, obj_ids, min_visib, screen_offset_m
                    screen_depth_mm=screen_depth_mm, ior=ior, rho_samples=rho_samples, code_margin=code_margin,
                    crease_deg=crease_deg, models_dir=models_dir, repair=repair)
     res = annotate_dataset(dataset, split, opts, obj_ids, min_visib, workers, parse_shard(shard), resume, chunk,
-                           report)
+                           report, device=device)
     echo_result(dataset, split, res)
     low = [r for r in res["rows"] if min_iou is not None and r.get("iou") is not None and r["iou"] < min_iou]
     if low:

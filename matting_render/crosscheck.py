@@ -23,9 +23,10 @@ import numpy as np
 
 from . import bop
 from .decode import Matte
+from .devices import DEVICE_CHOICES
 from .errors import InputError
 from .mitsuba_render import render_rho, trace_refraction
-from .mitsuba_setup import libllvm_in_use, select_variant
+from .mitsuba_setup import AUTO_VARIANTS, libllvm_in_use, select_variant
 from .normals import CREASE_DEG
 
 # rho is judged by its bias and by an MAE against the sample noise of both renders (docs/CROSSCHECK.md, "rho");
@@ -368,14 +369,15 @@ def crosscheck_dataset(dataset, heatmap_dir, split: str | None = None, views: in
                        thresholds: dict | None = None, scope: str = "instance", rho_spp: int = 1024,
                        max_depth: int = 16, tir: str = "stop", variant: str = "auto", seed: int = 0,
                        log: Callable[[str], None] | None = click.echo, progress: bool = True,
-                       rho_samples: int | None = None) -> dict:
+                       rho_samples: int | None = None, device: str = "auto") -> dict:
     """Cross-check every instance of `dataset` (or of one split; the first `views` images of each split): the
     report dict the command writes as JSON (format crosscheck/2), with per-instance rows and the pooled numbers.
 
     thresholds: DEFAULT_THRESHOLDS' keys (missing ones take the default; None skips one; rho is not judged with
     rho_spp <= 0). scope "instance": every instance and the pooled numbers must pass; "overall": the pooled ones.
     tir "stop" (as Cycles' Refraction BSDF: the matte marks those pixels invalid) or "reflect". rho_samples: the
-    samples of the dataset's rho (default: each instance's scene_rfa.json renderer.rho_samples). Heatmaps go to
+    samples of the dataset's rho (default: each instance's scene_rfa.json renderer.rho_samples). variant and
+    device: mitsuba_setup.select_variant (auto: cuda_ad_rgb on an NVIDIA GPU, else the CPU's). Heatmaps go to
     `heatmap_dir`; `log` gets the start line.
     """
     from tqdm import tqdm
@@ -386,7 +388,7 @@ def crosscheck_dataset(dataset, heatmap_dir, split: str | None = None, views: in
     scenes = read_instance_scenes(dataset, split, views)
     if rho_spp > 0 and rho_samples is None:
         _require_rho_samples(scenes)
-    used = select_variant(variant)
+    used = select_variant(variant, device)
     if log is not None:
         log(f"crosscheck: {len(scenes)} instances, Mitsuba variant {used}"
             + (f" (libLLVM {libllvm_in_use(used)})" if used.startswith("llvm") else ""))
@@ -467,12 +469,16 @@ def report_table(rep: dict) -> str:
 @click.option("--tir", type=click.Choice(["stop", "reflect"]), default="stop", show_default=True,
               help="Total internal reflection in the trace: end the ray (invalid), as Cycles' Refraction BSDF "
                    "does in the dataset's code renders, or reflect it.")
-@click.option("--variant", type=click.Choice(["auto", "llvm_ad_rgb", "scalar_rgb"]), default="auto",
-              show_default=True, help="Mitsuba variant; auto = llvm_ad_rgb when a libLLVM >= 16 is found.")
+@click.option("--variant", type=click.Choice(("auto",) + AUTO_VARIANTS), default="auto", show_default=True,
+              help="Mitsuba variant; auto = cuda_ad_rgb when CUDA is present, else llvm_ad_rgb when a libLLVM >= 16 "
+                   "is found, else scalar_rgb.")
+@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
+              help="Where Mitsuba runs: cpu (llvm_ad_rgb or scalar_rgb), cuda or optix (cuda_ad_rgb, which traces "
+                   "with OptiX), auto (the GPU when present).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the rho sampler.")
 def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, min_mask_iou, max_rho_bias,
                    rho_mae_margin, rho_mae_tolerance, max_rho_outliers, max_rho_mae, dataset_rho_samples, scope,
-                   rho_spp, max_depth, tir, variant, seed):
+                   rho_spp, max_depth, tir, variant, device, seed):
     """Rebuild every instance of DATASET in Mitsuba 3 and compare its flow, mask and rho with the dataset's.
 
     Reads only the dataset (camera.json, models, scene_gt, scene_camera, scene_rfa, flow/rho/mask). Prints a
@@ -487,7 +493,8 @@ def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, m
                   "rho_mae_tolerance": rho_mae_tolerance, "max_rho_outliers": max_rho_outliers,
                   "max_rho_mae": max_rho_mae}
     rep = crosscheck_dataset(dataset, heat_dir, split, views, thresholds, scope=scope, rho_spp=rho_spp,
-                             max_depth=max_depth, tir=tir, variant=variant, seed=seed, rho_samples=dataset_rho_samples)
+                             max_depth=max_depth, tir=tir, variant=variant, seed=seed, rho_samples=dataset_rho_samples,
+                             device=device)
     click.echo(report_table(rep))
     io.write_json(report, rep)
     click.echo(f"crosscheck: wrote {report} and {len(rep['instances'])} heatmaps in {heat_dir}")

@@ -26,6 +26,7 @@ import numpy as np
 
 from . import bop
 from .config import DatasetConfig, load_config
+from .devices import DEVICE_CHOICES, DEVICE_HELP, choose_device
 from .errors import InputError
 from .render import DEFAULT_WORKERS
 
@@ -106,11 +107,11 @@ def to_model_xyz(pos_cam: np.ndarray, R, t, mask: np.ndarray) -> np.ndarray:
 class Renderer:
     """Renders chunks of images of one dataset folder; thread-safe (all state per call)."""
 
-    def __init__(self, cfg: DatasetConfig, out, models, threads: int = 0):
+    def __init__(self, cfg: DatasetConfig, out, models, threads: int = 0, device: str = "cpu"):
         from . import scene as sc
         from .backgrounds import BackgroundSource
 
-        self.cfg, self.out, self.threads = cfg, Path(out), threads
+        self.cfg, self.out, self.threads, self.device = cfg, Path(out), threads, device
         self.stage_s: dict[str, float] = {}     # seconds per stage, summed over chunks (see `add_stage_s`)
         self._stage_lock = threading.Lock()
         self.models = {m.obj_id: m for m in models}
@@ -184,7 +185,7 @@ class Renderer:
         # Job files inside the first image's work folder: removed with it, also after a killed run.
         jobs = work[tasks[0]] / "jobs"
         t0 = time.perf_counter()
-        res = render_chunk(images, views, threads=self.threads, work_dir=jobs)
+        res = render_chunk(images, views, threads=self.threads, work_dir=jobs, device=self.device)
         per_image = [r.get("stage_s", {}) for r in res.get("images", [])]
         per_view = [r.get("stage_s", {}) for r in res.get("views", [])]
         # What the Blender process spent outside the images and views: start, imports, job and result files.
@@ -249,7 +250,8 @@ class Renderer:
         info = gt_info(mask, visib, idx > 0, *amodal_extent(mask, K, inst.R, inst.t, m.mesh))
         rfa = rfa_entry(inst.obj_id, screen_depth, m.ior, man, matte, cfg.render.rho_samples, blender,
                         rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise,
-                        denoise_quality=cfg.render.denoise_quality or "high", crease_deg=cfg.render.crease_deg)
+                        denoise_quality=cfg.render.denoise_quality or "high", crease_deg=cfg.render.crease_deg,
+                        device=self.device)
         if cfg.scene.kind == "tabletop":    # the RGB is not the matte over a screen image (reflow6d.data)
             rfa["scene"] = "tabletop"
         return gt, info, rfa
@@ -430,8 +432,10 @@ def _undo_failed_run(out: Path, tasks: list[Task], was: str) -> None:
 
 def render_dataset(cfg: DatasetConfig, out, workers: int = DEFAULT_WORKERS, shard: tuple[int, int] = (0, 1),
                    resume: bool = False, chunk: int | None = None, threads: int | None = None,
-                   progress: bool = True) -> dict:
-    """Render (the shard's part of) the dataset into `out`. Returns counts and timing."""
+                   progress: bool = True, device: str = "auto") -> dict:
+    """Render (the shard's part of) the dataset into `out` on `device` (devices.DEVICE_CHOICES). Returns counts,
+    timing and the device."""
+    device = choose_device(device)     # before the first write: a GPU that is not there is one line, exit 2
     out = Path(out)
     was = "new" if not out.exists() else "empty" if out.is_dir() and not any(out.iterdir()) else "used"
     tasks = plan(cfg, shard)
@@ -444,7 +448,7 @@ def render_dataset(cfg: DatasetConfig, out, workers: int = DEFAULT_WORKERS, shar
         else:
             for t in tasks:
                 part_path(out, t).unlink(missing_ok=True)
-        seconds, stage_s = _render_tasks(cfg, out, models, tasks, workers, chunk, threads, progress)
+        seconds, stage_s = _render_tasks(cfg, out, models, tasks, workers, chunk, threads, progress, device)
         counts = write_scene_jsons(out, cfg)
     except BaseException as e:
         _undo_failed_run(out, tasks, was)
@@ -454,13 +458,13 @@ def render_dataset(cfg: DatasetConfig, out, workers: int = DEFAULT_WORKERS, shar
     work = out / ".work"
     if work.is_dir() and not any(work.iterdir()):
         work.rmdir()
-    return {"rendered": len(tasks), "seconds": seconds, "images": counts, "stage_s": stage_s}
+    return {"rendered": len(tasks), "seconds": seconds, "images": counts, "stage_s": stage_s, "device": device}
 
 
 def _render_tasks(cfg, out: Path, models, tasks: list[Task], workers: int, chunk: int | None,
-                  threads: int | None, progress: bool) -> float:
+                  threads: int | None, progress: bool, device: str) -> float:
     """Render `tasks` in chunks on `workers` threads (one Blender process each); returns the seconds taken."""
-    renderer = Renderer(cfg, out, models, threads=worker_threads(workers, threads))
+    renderer = Renderer(cfg, out, models, threads=worker_threads(workers, threads), device=device)
     seconds = run_chunks(renderer.render_chunk, chunked(tasks, workers, chunk), workers, f"render {cfg.name}",
                          "img", progress)
     return seconds, stage_breakdown(renderer.stage_s)
@@ -536,13 +540,14 @@ def parse_shard(value: str) -> tuple[int, int]:
 @click.option("--chunk", type=click.IntRange(min=1), default=None,
               help="Images per Blender process (default: up to 16, so every worker gets work; a kill loses at "
                    "most one chunk).")
-def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk):
+@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True, help=DEVICE_HELP)
+def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, device):
     """Render a BOP dataset of glass objects: RGB, depth, masks, xyz and the refractive matte (flow, rho)."""
     cfg = load_config(config, models_dir=models_dir)
     if views is not None:
         cfg = cfg.with_views(views)
     res = render_dataset(cfg, out, workers=workers, shard=parse_shard(shard), resume=resume,
-                         chunk=chunk)
+                         chunk=chunk, device=device)
     n = res["rendered"]
     per = res["seconds"] / n if n else 0.0
     imgs = ", ".join(f"{k}: {v}" for k, v in res["images"].items())

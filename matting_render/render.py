@@ -4,7 +4,8 @@
 into flow / valid / rho / mask. Blender runs as a subprocess (`blender_scripts/SCRIPT.py`), one process for a
 whole list of views or images, so its start-up and scene build are paid once.
 
-Job JSON: {"views" or "images": [dataclasses.asdict(job), ...], "threads": N, "result_path": PATH}. The scripts
+Job JSON: {"views" or "images": [dataclasses.asdict(job), ...], "threads": N, "device": D, "result_path": PATH}
+(D: "cpu", "cuda" or "optix", resolved by `devices.choose_device`; bcommon.apply_device sets it). The scripts
 rebuild each entry with `from_dict` into the same dataclass, so every default lives here. Bad input inside Blender
 comes back in the result file as {"error": {"path": ..., "problem": ...}} and is raised here as `InputError`.
 This module imports neither bpy nor torch: the Blender scripts import it.
@@ -73,6 +74,7 @@ class MatteView:
     stacked: bool = True           # code, white and black frames in one render (bcommon.ScreenStack)
     rho_noise_threshold: float = RHO_NOISE_THRESHOLD  # Cycles adaptive sampling of rho; 0: rho_samples everywhere
     rho_estimator: str = "split"   # "split": exact principal path + sampled reflections; "glass": Glass BSDF alone
+    seed: int = 0                  # Cycles' sampling seed (bench/device_check.py: a second seed, the noise floor)
 
 
 @dataclass
@@ -195,14 +197,15 @@ def _job_folder(work_dir):
         yield Path(work_dir)
 
 
-def run_blender_script(script: str, job: dict, threads: int = 0, quiet: bool = True, work_dir=None) -> dict:
+def run_blender_script(script: str, job: dict, threads: int = 0, quiet: bool = True, work_dir=None,
+                       device: str = "cpu") -> dict:
     """Run `blender_scripts/<script>` on a JSON job in a fresh Python with bpy; return its JSON result.
     The job and result files go to `work_dir` (kept there, the caller owns it), else to a temporary folder."""
     with _job_folder(work_dir) as folder:
         stem = Path(script).stem
         job_path, result_path = folder / f"{stem}_job.json", folder / f"{stem}_result.json"
         result_path.unlink(missing_ok=True)  # a stale result must not pass for this run's
-        job_path.write_text(json.dumps(dict(job, threads=threads, result_path=str(result_path))))
+        job_path.write_text(json.dumps(dict(job, threads=threads, device=device, result_path=str(result_path))))
         # Blender's own temp folder inside the job folder: a killed run (several workers: a Blender process is
         # always in flight) leaves it where the next run cleans up, not in the system's temp
         blender_tmp = folder / f"{stem}_tmp"
@@ -246,17 +249,19 @@ def _check_views(views: list[MatteView]) -> None:
             raise InputError(v.out_dir, f"rho_estimator must be 'split' or 'glass', got {v.rho_estimator!r}")
 
 
-def render_calibration(views: list[MatteView], threads: int = 0, quiet: bool = True, work_dir=None) -> list[dict]:
+def render_calibration(views: list[MatteView], threads: int = 0, quiet: bool = True, work_dir=None,
+                       device: str = "cpu") -> list[dict]:
     """Render the Gray-code frames of every view (one Blender process). Returns per-view timing info."""
     _check_views(views)
     job = {"views": [dataclasses.asdict(v) for v in views]}
     return run_blender_script("render_calibration.py", job, threads=threads, quiet=quiet,
-                              work_dir=work_dir).get("views", [])
+                              work_dir=work_dir, device=device).get("views", [])
 
 
-def render_chunk(images: list[SceneImage], views: list[MatteView], threads: int = 0, work_dir=None) -> dict:
+def render_chunk(images: list[SceneImage], views: list[MatteView], threads: int = 0, work_dir=None,
+                 device: str = "cpu") -> dict:
     """Scene images (render_scene.py) and calibration views (render_calibration.py) in one Blender process:
     {"images": [per-image info], "views": [per-view info], "blender": version}."""
     _check_views(views)
     job = {"images": [dataclasses.asdict(i) for i in images], "views": [dataclasses.asdict(v) for v in views]}
-    return run_blender_script("render_chunk.py", job, threads=threads, work_dir=work_dir)
+    return run_blender_script("render_chunk.py", job, threads=threads, work_dir=work_dir, device=device)

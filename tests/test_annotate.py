@@ -107,7 +107,8 @@ def test_annotating_a_rendered_dataset_gives_back_its_mattes_bit_for_bit(rendere
             assert abs(a["screen_depth_mm"] - b["screen_depth_mm"]) < 1e-4
             assert {k: a[k] for k in ("obj_id", "ior", "code", "valid_px")} == \
                    {k: b[k] for k in ("obj_id", "ior", "code", "valid_px")}
-            assert a["renderer"] == {k: v for k, v in b["renderer"].items() if k not in ("rgb_samples", "denoise")}
+            rgb_only = ("rgb_samples", "denoise", "denoise_quality")    # annotate renders no RGB image
+            assert a["renderer"] == {k: v for k, v in b["renderer"].items() if k not in rgb_only}
             assert a["annotate"] == {"model": f"models/obj_{a['obj_id']:06d}.ply", "repair": None,
                                      "screen": "bounding sphere + 100 mm"}
     after = md5s(ds)

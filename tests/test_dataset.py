@@ -45,9 +45,9 @@ def dataset(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ds")
     cfg = tiny_config(tmp)
     out = tmp / "tiny"
-    r = cli("render", "--config", cfg, "--out", out, "--workers", "2")
+    r = cli("render", "--config", cfg, "--out", out, "--workers", "2", "--device", "cpu")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert f"wrote {out}" in r.stdout
+    assert f"wrote {out}" in r.stdout and "device: cpu (--device cpu)" in r.stdout
     return cfg, out
 
 
@@ -89,6 +89,7 @@ def test_bop_json_fields_and_types(dataset):
                 assert r["obj_id"] == g["obj_id"] and r["ior"] == 1.5
                 assert r["screen_depth_mm"] > g["cam_t_m2c"][2]
                 assert r["code"]["subpixel"] == 4 and r["renderer"]["engine"] == "CYCLES"
+                assert r["renderer"]["device"] == "cpu"     # --device, recorded per instance
     targets = json.loads((out / "test_targets_bop19.json").read_text())
     assert {t["im_id"] for t in targets} == {0, 1}
     assert all(set(t) == {"im_id", "obj_id", "inst_count", "scene_id"} for t in targets)
@@ -173,8 +174,8 @@ def test_killed_run_resumes_to_identical_dataset(dataset, tmp_path):
     sys_tmp = tmp_path / "system_temp"   # the kill must leave nothing in the system's temp folder either
     sys_tmp.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "matting_render.cli", "render", "--config", str(cfg), "--out",
-                             str(out), "--chunk", "1"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True, env=dict(os.environ, TMPDIR=str(sys_tmp)))
+                             str(out), "--chunk", "1", "--device", "cpu"], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True, env=dict(os.environ, TMPDIR=str(sys_tmp)))
     deadline = time.time() + 60
     while time.time() < deadline and not list(out.glob("*/000000/.parts/[0-9]*.json")):
         time.sleep(0.05)
@@ -183,7 +184,7 @@ def test_killed_run_resumes_to_identical_dataset(dataset, tmp_path):
     done = len(list(out.glob("*/000000/.parts/[0-9]*.json")))
     assert 1 <= done < 4
     assert not list(sys_tmp.iterdir())
-    r = cli("render", "--config", cfg, "--out", out, "--resume")
+    r = cli("render", "--config", cfg, "--out", out, "--resume", "--device", "cpu")
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"rendered {4 - done} images" in r.stdout
     assert jsons(out) == jsons(ref)
