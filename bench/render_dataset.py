@@ -3,7 +3,7 @@ time per stage, for the current recipe and the one before it in the same run: fo
 issue 13 (one render per calibration frame, rho at a fixed sample count), for tabletop scenes (issue 14: 3 glass
 objects, 3 distractors and their mattes per image) the RGB at 32 samples with the high-quality denoiser.
 Writes a table and bench/results/render_dataset.json (`--no-before`: the current recipe only); the file keeps the
-rows of configs not run this time.
+rows of configs and recipes not run this time.
 Targets on 2 cores: >= 1200 views an hour at TOD resolution, >= 400 for TOD tabletop images.
 
     .venv/bin/python bench/render_dataset.py [--views 16] [--configs tod,trans32k6d,tod_tabletop] [--workers 1,2]
@@ -89,10 +89,11 @@ def main():
     print("| --- |" + " --- |" * len(rows))
     for k in stages:
         print(f"| {k} | " + " | ".join(f"{r['stage_seconds_per_view'].get(k, 0.0):.3f}" for r in rows) + " |")
-    # rows of configs not run this time stay as the file had them (one bench run per config is enough)
-    ran = set(args.configs.split(","))
+    # rows of (config, recipe) pairs not run this time stay as the file had them
+    ran = {(r["config"], r["recipe"]) for r in rows}
     if Path(args.out).is_file():
-        rows = [r for r in json.loads(Path(args.out).read_text()).get("rows", []) if r["config"] not in ran] + rows
+        rows = [r for r in json.loads(Path(args.out).read_text()).get("rows", [])
+                if (r["config"], r["recipe"]) not in ran] + rows
     write_json(args.out, {"machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
                           "target_views_per_hour_tod": TARGETS["tod"], "targets_views_per_hour": TARGETS,
                           "rows": rows})
