@@ -111,6 +111,11 @@ def write_ledger(ledger: dict) -> None:
     os.replace(tmp, LEDGER)      # a kill never leaves half a ledger
 
 
+def below(error, threshold) -> bool:
+    """error < threshold; metrics.json writes BOP's infinite errors (poses whose spheres do not overlap) as null."""
+    return error is not None and error < threshold
+
+
 def target_scores(metrics: dict) -> list[dict]:
     """Per target (one GT of one image): AR and its three parts, ADD(-S) 0.1d, re, te (BOP's definitions; a
     target without an estimate scores 0)."""
@@ -123,11 +128,11 @@ def target_scores(metrics: dict) -> list[dict]:
             out.append({"key": key, "AR": 0.0, "AR_VSD": 0.0, "AR_MSSD": 0.0, "AR_MSPD": 0.0, "ADD(-S)": 0.0,
                         "re_deg": None, "te_mm": None})
             continue
-        vsd = float(np.mean([[e < th for th in M.VSD_THRESHOLDS] for e in p["vsd"]]))
-        mssd = float(np.mean([p["mssd_norm"] < th for th in M.MSSD_THRESHOLDS]))
-        mspd = float(np.mean([p["mspd_norm"] < th for th in M.MSPD_THRESHOLDS]))
+        vsd = float(np.mean([[below(e, th) for th in M.VSD_THRESHOLDS] for e in p["vsd"]]))
+        mssd = float(np.mean([below(p["mssd_norm"], th) for th in M.MSSD_THRESHOLDS]))
+        mspd = float(np.mean([below(p["mspd_norm"], th) for th in M.MSPD_THRESHOLDS]))
         out.append({"key": key, "AR": (vsd + mssd + mspd) / 3, "AR_VSD": vsd, "AR_MSSD": mssd, "AR_MSPD": mspd,
-                    "ADD(-S)": float(p["ad_norm"] < 0.1), "re_deg": p["re_deg"], "te_mm": p["te_mm"]})
+                    "ADD(-S)": float(below(p["ad_norm"], 0.1)), "re_deg": p["re_deg"], "te_mm": p["te_mm"]})
     return out
 
 
