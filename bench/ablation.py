@@ -143,6 +143,18 @@ def summary(metrics: dict) -> dict:
             "targets": metrics["n_targets"]}
 
 
+def training_seconds(log_csv: Path, fallback: float) -> float:
+    """The run's own clock from log.csv: time_s restarts at each sitting (--resume appends), so the sum of each
+    sitting's last time_s (the wall time of this call alone would miss what earlier sittings trained)."""
+    import csv
+
+    with open(log_csv) as f:
+        times = [float(r["time_s"]) for r in csv.DictReader(f) if r.get("time_s")]
+    if not times:
+        return fallback
+    return sum(a for a, b in zip(times, times[1:] + [0.0]) if b < a)
+
+
 def do_run(name: str, variant: str, seed: int, pack: Path, config_hash: str, iterations: int | None) -> dict:
     """Train (continuing from the run's last checkpoint) and score one run; its ledger record."""
     out = RUNS / name.replace("/", "_")
@@ -154,7 +166,7 @@ def do_run(name: str, variant: str, seed: int, pack: Path, config_hash: str, ite
     if (out / "last.pt").is_file():
         args.append("--resume")
     py(*args)
-    train_s = time.perf_counter() - t0
+    train_s = training_seconds(out / "log.csv", time.perf_counter() - t0)
     rec = {"variant": variant, "seed": seed, "config_hash": config_hash, "train_s": train_s, "splits": {},
            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform()}}
