@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import HDRI_SUFFIXES, IMAGE_SUFFIXES, MESH_SUFFIXES, asset_files
+from .config import ASSET_FOLDERS, asset_files
 from .errors import InputError
 from .geometry import project_posed, random_rotations
 
@@ -166,7 +166,11 @@ def sample_tabletops(cfg, models: dict, split_seed: int, images: list, threads: 
     with their render.Tabletop. Distractor meshes for the physics go to each image's work folder."""
     from pathlib import Path
 
-    drops = [_draw_bodies(cfg, models, split_seed, im_id, Path(work)) for im_id, work in images]
+    # each asset folder listed once for all the images: {scene key: files ([] when unset)}
+    assets = {key: asset_files(getattr(cfg.scene, key), suffixes) if getattr(cfg.scene, key) else []
+              for key, suffixes in ASSET_FOLDERS.items()}
+    drops = [_draw_bodies(cfg, models, split_seed, im_id, Path(work), assets["distractors_dir"])
+             for im_id, work in images]
     pending = drops
     for _ in range(DROP_TRIES):     # a body still rocking after 10 s (a ball on a handle): drop them again
         worlds = [drop_poses(d.meshes, d.rng, cfg.scene.drop_area_mm, where=cfg.path) for d in pending]
@@ -182,10 +186,10 @@ def sample_tabletops(cfg, models: dict, split_seed: int, images: list, threads: 
     else:
         raise InputError(cfg.path, f"scene: image {pending[0].im_id}'s bodies did not come to rest on the table "
                                    f"in {DROP_TRIES} drops: widen table_half_mm or drop_area_mm")
-    return [_place_camera(cfg, d) for d in drops]
+    return [_place_camera(cfg, d, assets) for d in drops]
 
 
-def _draw_bodies(cfg, models: dict, split_seed: int, im_id: int, work) -> _Drop:
+def _draw_bodies(cfg, models: dict, split_seed: int, im_id: int, work, mesh_files: list) -> _Drop:
     """The image's glass objects and distractors (their meshes written to `work`)."""
     from .scene import distractor_mesh
 
@@ -195,7 +199,6 @@ def _draw_bodies(cfg, models: dict, split_seed: int, im_id: int, work) -> _Drop:
     n_obj = int(rng.integers(sc.objects_per_image[0], sc.objects_per_image[1] + 1))
     n_dis = int(rng.integers(sc.distractors[0], sc.distractors[1] + 1))
     chosen = [int(obj_ids[rng.integers(len(obj_ids))]) for _ in range(n_obj)]
-    mesh_files = asset_files(sc.distractors_dir, MESH_SUFFIXES) if sc.distractors_dir else []
     distractors = []
     for j in range(n_dis):
         d = _draw_distractor(rng, mesh_files)
@@ -229,23 +232,23 @@ def _draw_distractor(rng: np.random.Generator, mesh_files: list):
     return Distractor(kind, size.tolist(), np.eye(3).tolist(), [0.0, 0.0, 0.0], color, **look)
 
 
-def _table_assets(sc, rng: np.random.Generator) -> dict:
+def _table_assets(sc, rng: np.random.Generator, assets: dict) -> dict:
     """render.Tabletop's optional parts: a photo on the table, walls, an environment map (drawn only when set)."""
     out = {}
     if sc.table_textures_dir:
-        files = asset_files(sc.table_textures_dir, IMAGE_SUFFIXES)
+        files = assets["table_textures_dir"]
         out.update(texture=files[int(rng.integers(len(files)))], texture_tile_mm=float(rng.uniform(200, 800)),
                    texture_rotation_deg=float(rng.uniform(0, 360)))
     if sc.walls:
         out.update(walls=True, wall_color=rng.uniform(0.2, 0.9, 3).tolist())
     if sc.hdri_dir:
-        files = asset_files(sc.hdri_dir, HDRI_SUFFIXES)
+        files = assets["hdri_dir"]
         out.update(hdri=files[int(rng.integers(len(files)))], hdri_rotation_deg=float(rng.uniform(0, 360)),
                    hdri_strength=float(rng.uniform(*sc.hdri_strength)))
     return out
 
 
-def _place_camera(cfg, d: _Drop):
+def _place_camera(cfg, d: _Drop, assets: dict):
     """The settled image's camera, screen depth, table look and lights: its scene.Scene."""
     from .render import AreaLight, Tabletop
     from .scene import Instance, Scene, visible_fraction
@@ -284,5 +287,5 @@ def _place_camera(cfg, d: _Drop):
                      roughness=float(rng.uniform(0.2, 0.9)), texture_cells_per_m=float(rng.uniform(5, 60)),
                      sun_elevation_deg=float(rng.uniform(*sc.sun_elevation_deg)),
                      sun_azimuth_deg=float(rng.uniform(0, 360)), sky_strength=float(rng.uniform(*sc.sky_strength)),
-                     area_lights=lights, **_table_assets(sc, rng))
+                     area_lights=lights, **_table_assets(sc, rng, assets))
     return Scene(int(d.im_id), instances, dis, screen, background_seed=int(rng.integers(2 ** 31)), tabletop=table)
