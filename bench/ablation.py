@@ -290,6 +290,12 @@ def report(ledger: dict, out_md: Path, out_png: Path) -> str:
              f"({', '.join(f'{v} {len(r)}' for v, r in done.items())})."
              + ("" if len(counts) == 1 else " Variants have different numbers of seeds so far: their intervals "
                 "are not alike yet."), ""]
+    trained_on = ledger.get("protocol", {}).get("pack")
+    moved = [f"{n} (pack {r['pack']})" for n, r in ledger["runs"].items() if r.get("pack", trained_on) != trained_on]
+    if moved:
+        lines[-1:-1] = [f"Trained on another pack than the ledger's ({trained_on}): {', '.join(moved)}: the data "
+                        "rendered again from the same configs and seeds (the same scenes and test targets), but "
+                        "not bit for bit the same images."]
     ci = {}
     for split in SPLITS:
         lines += [f"**{split}** (mean over seeds, spread min-max; [95 % bootstrap interval, seeds and targets "
@@ -381,6 +387,8 @@ def main():
     ap.add_argument("--only", default=None, help="one run, VARIANT/seedN")
     ap.add_argument("--iterations", type=int, default=None, help="override (smoke runs; not for the study)")
     ap.add_argument("--seeds", default=",".join(map(str, SEEDS)))
+    ap.add_argument("--new-pack", action="store_true",
+                    help="the data differ from the ledger's pack (another render): train every run anew on them")
     args = ap.parse_args()
     if args.report:
         print(report(read_ledger(), REPO / "bench" / "results" / "ablation.md",
@@ -389,8 +397,15 @@ def main():
     pack = prepare_data()
     pack_hash = file_hash(pack)
     ledger = read_ledger()
+    # the pack is a pure function of the rendered data (numpy's zip entries carry no time), so data rendered again
+    # on a new machine give the ledger's hash back; another hash means other data, and every finished run is stale
+    trained_on = ledger.get("protocol", {}).get("pack")
+    if trained_on not in (None, pack_hash) and ledger["runs"] and not (args.only or args.new_pack):
+        sys.exit(f"error: {pack}: its hash {pack_hash} is not the ledger's {trained_on}: the data differ from those "
+                 "its runs were trained on; `--new-pack` trains every run anew on them, `--only RUN` one run")
     ledger["protocol"] = {"data": "configs/ablation.yaml", "shift": "configs/ablation_shift.yaml",
-                          "model": str(MODEL_CONFIG.relative_to(REPO)), "pack": pack_hash}
+                          "model": str(MODEL_CONFIG.relative_to(REPO)),
+                          "pack": trained_on if trained_on and args.only else pack_hash}   # --only: one run moves
     for seed in map(int, args.seeds.split(",")):
         for variant in VARIANTS:
             name = f"{variant}/seed{seed}"
@@ -401,7 +416,7 @@ def main():
                 print(f"{name}: in the ledger, skipped", flush=True)
                 continue
             print(f"{name}: training", flush=True)
-            ledger["runs"][name] = do_run(name, variant, seed, pack, h, args.iterations)
+            ledger["runs"][name] = dict(do_run(name, variant, seed, pack, h, args.iterations), pack=pack_hash)
             write_ledger(ledger)
             s = ledger["runs"][name]["splits"]
             print(f"{name}: AR test {100 * s['test']['summary']['AR']:.1f}, test_shift "

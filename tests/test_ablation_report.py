@@ -75,7 +75,31 @@ def test_report_the_opposite_is_named_and_mismatched_targets_refused(tmp_path):
             {"full": (0.2, 0.2), "geometric": (0.7, 0.7)}.items()}
     text = ablation.report({"runs": runs}, tmp_path / "a.md", tmp_path / "a.png")
     assert all(claim(text, "the refractive intermediate", s).count("does not hold") == 2 for s in ablation.SPLITS)
-    assert "Runs in the ledger: 2 (full 1, geometric 1)" in text
+    assert "Runs in the ledger: 2 (full 1, geometric 1)" in text and "another pack" not in text
+    # a run trained on data rendered again (another pack hash) is named: its images are not the others'
+    ledger = {"protocol": {"pack": "aaaa"}, "runs": dict(runs, **{"geometric/seed0": dict(runs["geometric/seed0"],
+                                                                                        pack="bbbb")})}
+    text = ablation.report(ledger, tmp_path / "a.md", tmp_path / "a.png")
+    assert "Trained on another pack than the ledger's (aaaa): geometric/seed0 (pack bbbb)" in text
     runs["geometric/seed0"]["splits"]["test"]["targets"][0]["key"] = "999/0"
     with pytest.raises(SystemExit, match="was scored on other test targets"):
         ablation.report({"runs": runs}, tmp_path / "a.md", tmp_path / "a.png")
+
+
+def test_a_pack_of_other_data_stops_the_study_instead_of_retraining_it(tmp_path, monkeypatch):
+    """Data rendered again that differ from those the ledger's runs were trained on would make every finished run
+    stale: the study stops with one line naming the pack, not hours of silent retraining."""
+    ablation = load_ablation()
+    pack = tmp_path / "train.npz"
+    np.savez_compressed(pack, a=np.zeros(3))
+    ledger = tmp_path / "ablation.json"
+    ledger.write_text('{"protocol": {"pack": "0123456789abcdef"}, "runs": {"full/seed0": {}}}')
+    monkeypatch.setattr(ablation, "prepare_data", lambda: pack)
+    monkeypatch.setattr(ablation, "LEDGER", ledger)
+    monkeypatch.setattr("sys.argv", ["ablation.py"])
+    with pytest.raises(SystemExit, match=f"error: {pack}: its hash .* is not the ledger's 0123456789abcdef"):
+        ablation.main()
+    # the same arrays packed again years later give the same file: the ledger's hash comes back
+    monkeypatch.setattr("time.time", lambda: 2.0e9)
+    np.savez_compressed(tmp_path / "again.npz", a=np.zeros(3))
+    assert ablation.file_hash(tmp_path / "again.npz") == ablation.file_hash(pack)
