@@ -59,11 +59,17 @@ NEAR_MARGIN = 0.027
 BOOTSTRAP = 2000
 
 
+def fail(message: str):
+    """One line on stderr and exit 2, as the project's commands do."""
+    print(message, file=sys.stderr)
+    raise SystemExit(2)
+
+
 def py(*args, **kw) -> None:
     """A project command in this venv; a failure stops the study with its last line."""
     r = subprocess.run([sys.executable, *map(str, args)], cwd=REPO, **kw)
     if r.returncode != 0:
-        sys.exit(f"error: {' '.join(map(str, args[:3]))} ... failed (exit {r.returncode})")
+        fail(f"error: {' '.join(map(str, args[:3]))} ... failed (exit {r.returncode})")
 
 
 # ------------------------------------------------------------------------------------------------------ data
@@ -74,7 +80,7 @@ def write_photos() -> None:
     try:
         from skimage import data
     except ImportError:
-        sys.exit("error: scikit-image: not installed; `make setup-dev` installs the dev dependencies")
+        fail("error: scikit-image: not installed; `make setup-dev` installs the dev dependencies")
     import cv2
 
     PHOTOS.mkdir(parents=True, exist_ok=True)
@@ -215,7 +221,7 @@ def score_matrix(runs: list[dict], split: str, key: str, keys: list[str]) -> np.
     for r in runs:
         scores = {t["key"]: t[key] for t in r["splits"][split]["targets"]}
         if sorted(scores) != keys:
-            sys.exit(f"error: {LEDGER}: {r['variant']}/seed{r['seed']} was scored on other {split} targets than "
+            fail(f"error: {LEDGER}: {r['variant']}/seed{r['seed']} was scored on other {split} targets than "
                      "the first run of the ledger")
         rows.append([scores[k] for k in keys])
     return np.array(rows, float)
@@ -283,7 +289,7 @@ def report(ledger: dict, out_md: Path, out_png: Path) -> str:
     by_variant = {v: [r for r in ledger["runs"].values() if r["variant"] == v] for v in VARIANTS}
     done = {v: rs for v, rs in by_variant.items() if rs}
     if not done:
-        sys.exit(f"error: {LEDGER}: no finished run yet")
+        fail(f"error: {LEDGER}: no finished run yet")
     boot = Bootstrap(done, rng)
     counts = {len(rs) for rs in done.values()}
     lines = [f"Runs in the ledger: {sum(len(r) for r in done.values())} "
@@ -401,7 +407,7 @@ def main():
     # on a new machine give the ledger's hash back; another hash means other data, and every finished run is stale
     trained_on = ledger.get("protocol", {}).get("pack")
     if trained_on not in (None, pack_hash) and ledger["runs"] and not (args.only or args.new_pack):
-        sys.exit(f"error: {pack}: its hash {pack_hash} is not the ledger's {trained_on}: the data differ from those "
+        fail(f"error: {pack}: its hash {pack_hash} is not the ledger's {trained_on}: the data differ from those "
                  "its runs were trained on; `--new-pack` trains every run anew on them, `--only RUN` one run")
     ledger["protocol"] = {"data": "configs/ablation.yaml", "shift": "configs/ablation_shift.yaml",
                           "model": str(MODEL_CONFIG.relative_to(REPO)),

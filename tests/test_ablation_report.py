@@ -68,7 +68,7 @@ def test_seed_spread_widens_the_interval(tmp_path):
     assert claim(text, "the refractive intermediate beats", "test").count("cannot be decided") == 2
 
 
-def test_report_the_opposite_is_named_and_mismatched_targets_refused(tmp_path):
+def test_report_the_opposite_is_named_and_mismatched_targets_refused(tmp_path, capsys):
     ablation = load_ablation()
     rng = np.random.default_rng(2)
     runs = {f"{v}/seed0": fake_run(v, 0, *ar, rng) for v, ar in
@@ -82,11 +82,12 @@ def test_report_the_opposite_is_named_and_mismatched_targets_refused(tmp_path):
     text = ablation.report(ledger, tmp_path / "a.md", tmp_path / "a.png")
     assert "Trained on another pack than the ledger's (aaaa): geometric/seed0 (pack bbbb)" in text
     runs["geometric/seed0"]["splits"]["test"]["targets"][0]["key"] = "999/0"
-    with pytest.raises(SystemExit, match="was scored on other test targets"):
+    with pytest.raises(SystemExit) as stop:
         ablation.report({"runs": runs}, tmp_path / "a.md", tmp_path / "a.png")
+    assert stop.value.code == 2 and "was scored on other test targets" in capsys.readouterr().err
 
 
-def test_a_pack_of_other_data_stops_the_study_instead_of_retraining_it(tmp_path, monkeypatch):
+def test_a_pack_of_other_data_stops_the_study_instead_of_retraining_it(tmp_path, monkeypatch, capsys):
     """Data rendered again that differ from those the ledger's runs were trained on would make every finished run
     stale: the study stops with one line naming the pack, not hours of silent retraining."""
     ablation = load_ablation()
@@ -97,8 +98,11 @@ def test_a_pack_of_other_data_stops_the_study_instead_of_retraining_it(tmp_path,
     monkeypatch.setattr(ablation, "prepare_data", lambda: pack)
     monkeypatch.setattr(ablation, "LEDGER", ledger)
     monkeypatch.setattr("sys.argv", ["ablation.py"])
-    with pytest.raises(SystemExit, match=f"error: {pack}: its hash .* is not the ledger's 0123456789abcdef"):
+    with pytest.raises(SystemExit) as stop:
         ablation.main()
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.startswith(f"error: {pack}: its hash ") and err.count("\n") == 1
+    assert "is not the ledger's 0123456789abcdef" in err
     # the same arrays packed again years later give the same file: the ledger's hash comes back
     monkeypatch.setattr("time.time", lambda: 2.0e9)
     np.savez_compressed(tmp_path / "again.npz", a=np.zeros(3))
