@@ -300,8 +300,8 @@ def report(ledger: dict, out_md: Path, out_png: Path) -> str:
     moved = [f"{n} (pack {r['pack']})" for n, r in ledger["runs"].items() if r.get("pack", trained_on) != trained_on]
     if moved:
         lines[-1:-1] = [f"Trained on another pack than the ledger's ({trained_on}): {', '.join(moved)}: the data "
-                        "rendered again from the same configs and seeds (the same scenes and test targets), but "
-                        "not bit for bit the same images."]
+                        "rendered again from the same configs and seeds (the same scenes and test targets, scored on "
+                        "their own render of the test splits), not bit for bit the same pack."]
     ci = {}
     for split in SPLITS:
         lines += [f"**{split}** (mean over seeds, spread min-max; [95 % bootstrap interval, seeds and targets "
@@ -403,15 +403,16 @@ def main():
     pack = prepare_data()
     pack_hash = file_hash(pack)
     ledger = read_ledger()
-    # the pack is a pure function of the rendered data (numpy's zip entries carry no time), so data rendered again
-    # on a new machine give the ledger's hash back; another hash means other data, and every finished run is stale
+    # the pack is a pure function of the rendered data and its encoders (numpy's zip entries carry no time), so
+    # data rendered again give the ledger's hash back; another hash means other data (or another zlib, libpng or
+    # model config), and every finished run would be stale
     trained_on = ledger.get("protocol", {}).get("pack")
     if trained_on not in (None, pack_hash) and ledger["runs"] and not (args.only or args.new_pack):
-        fail(f"error: {pack}: its hash {pack_hash} is not the ledger's {trained_on}: the data differ from those "
+        fail(f"error: {pack}: its hash {pack_hash} is not the ledger's {trained_on}: other data (or encoders) than "
                  "its runs were trained on; `--new-pack` trains every run anew on them, `--only RUN` one run")
     ledger["protocol"] = {"data": "configs/ablation.yaml", "shift": "configs/ablation_shift.yaml",
                           "model": str(MODEL_CONFIG.relative_to(REPO)),
-                          "pack": trained_on if trained_on and args.only else pack_hash}   # --only: one run moves
+                          "pack": trained_on if trained_on and args.only and not args.new_pack else pack_hash}
     for seed in map(int, args.seeds.split(",")):
         for variant in VARIANTS:
             name = f"{variant}/seed{seed}"
