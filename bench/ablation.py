@@ -222,7 +222,7 @@ def score_matrix(runs: list[dict], split: str, key: str, keys: list[str]) -> np.
         scores = {t["key"]: t[key] for t in r["splits"][split]["targets"]}
         if sorted(scores) != keys:
             fail(f"error: {LEDGER}: {r['variant']}/seed{r['seed']} was scored on other {split} targets than "
-                     "the first run of the ledger")
+                 "the first run of the ledger")
         rows.append([scores[k] for k in keys])
     return np.array(rows, float)
 
@@ -400,6 +400,9 @@ def main():
         print(report(read_ledger(), REPO / "bench" / "results" / "ablation.md",
                      REPO / "docs" / "img" / "ablation_ar.png"))
         return
+    names = [f"{v}/seed{s}" for s in map(int, args.seeds.split(",")) for v in VARIANTS]
+    if args.only and args.only not in names:
+        fail(f"error: --only {args.only}: not a run of the study (one of {', '.join(names)})")
     pack = prepare_data()
     pack_hash = file_hash(pack)
     ledger = read_ledger()
@@ -409,7 +412,7 @@ def main():
     trained_on = ledger.get("protocol", {}).get("pack")
     if trained_on not in (None, pack_hash) and ledger["runs"] and not (args.only or args.new_pack):
         fail(f"error: {pack}: its hash {pack_hash} is not the ledger's {trained_on}: other data (or encoders) than "
-                 "its runs were trained on; `--new-pack` trains every run anew on them, `--only RUN` one run")
+             "its runs were trained on; `--new-pack` trains every run anew on them, `--only RUN` one run")
     ledger["protocol"] = {"data": "configs/ablation.yaml", "shift": "configs/ablation_shift.yaml",
                           "model": str(MODEL_CONFIG.relative_to(REPO)),
                           "pack": trained_on if trained_on and args.only and not args.new_pack else pack_hash}

@@ -103,6 +103,14 @@ def test_a_pack_of_other_data_stops_the_study_instead_of_retraining_it(tmp_path,
     err = capsys.readouterr().err
     assert stop.value.code == 2 and err.startswith(f"error: {pack}: its hash ") and err.count("\n") == 1
     assert "is not the ledger's 0123456789abcdef" in err
+    # a run that is not in the study is refused before anything is rendered, not silently skipped
+    monkeypatch.setattr("sys.argv", ["ablation.py", "--only", "full/seed7"])
+    monkeypatch.setattr(ablation, "prepare_data", lambda: pytest.fail("rendered for a run not in the study"))
+    with pytest.raises(SystemExit) as stop:
+        ablation.main()
+    err = capsys.readouterr().err
+    assert stop.value.code == 2
+    assert err.startswith("error: --only full/seed7: not a run of the study (one of full/seed0")
     # the same arrays packed again years later give the same file: the ledger's hash comes back
     monkeypatch.setattr("time.time", lambda: 2.0e9)
     np.savez_compressed(tmp_path / "again.npz", a=np.zeros(3))
