@@ -47,6 +47,7 @@ def matte_showcase(out: Path) -> list[dict]:
     from matting_render.flowviz import wheel_legend
     from matting_render.io import write_png
     from matting_render.models import centre, procedural
+    from matting_render.recipe import MatteRecipe
     from matting_render.render import MatteView, render_calibration
 
     W, H = 320, 240
@@ -57,9 +58,9 @@ def matte_showcase(out: Path) -> list[dict]:
     centre(procedural("bottle_0")[0]).export(bottle)
     tilt = trimesh.transformations.rotation_matrix(np.radians(80), [1, 0, 0])[:3, :3]
     views = [MatteView(str(sphere), np.eye(3).tolist(), [0, 0, 400.0], K, W, H, str(out / "frames_sphere"),
-                       screen_depth=700.0, rho_samples=32),
+                       screen_depth=700.0, recipe=MatteRecipe(rho_samples=32)),
              MatteView(str(bottle), tilt.tolist(), [0, 0, 450.0], K, W, H, str(out / "frames_bottle"),
-                       screen_depth=700.0, rho_samples=32)]
+                       screen_depth=700.0, recipe=MatteRecipe(rho_samples=32))]
     info = render_calibration(views, work_dir=out / "jobs")   # job files beside the frames, not in /tmp
     shutil.rmtree(out / "jobs")
     write_png(out / "wheel.png", wheel_legend(96))
