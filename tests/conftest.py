@@ -1,5 +1,6 @@
 """Markers for the expensive parts of the suite, so that `pytest -m "not blender and not mitsuba"` (make
-test-fast) is a quick loop: `blender` (real Blender renders), `mitsuba` (real Mitsuba renders), `slow`.
+test-fast) is a quick loop: `blender` (real Blender renders), `mitsuba` (real Mitsuba renders), `slow`;
+`cluster` (a real local SLURM: make test-cluster, left out of make test).
 
 A test without the `blender` marker that starts Blender in this process, or one without `mitsuba` that renders
 with Mitsuba, fails: the markers stay true."""
@@ -9,6 +10,7 @@ MARKERS = {
     "blender": "runs real Blender (bpy) renders",
     "mitsuba": "runs real Mitsuba 3 renders",
     "slow": "takes more than a few seconds (training, large renders)",
+    "cluster": "submits jobs to a real local SLURM (make test-cluster; make test leaves it out)",
 }
 GUARDED = {  # marker -> (module, function) that does the expensive work in this process
     "blender": [("matting_render.render", "run_blender_script")],
