@@ -13,7 +13,7 @@ SPLIT   ?=
 RUN     ?= runs/$(DATASET)
 APT_LIBS := libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libsm6 libgl1 libxxf86vm1 libegl1 libglib2.0-0
 
-.PHONY: setup setup-dev test lint test-fast demo render annotate train eval crosscheck bench ablation clean
+.PHONY: setup setup-dev test test-cluster lint test-fast demo render annotate train eval crosscheck bench ablation clean
 
 setup: $(STAMP)
 
@@ -32,7 +32,11 @@ setup-dev: setup
 LIBRARY := matting_render reflow6d blender_scripts
 
 test: setup lint
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -m "not cluster" tests
+
+# the SLURM job scripts on a real one-node SLURM on localhost (scripts/slurm/local_cluster.sh; root, apt)
+test-cluster: setup
+	$(PY) -m pytest -q -m cluster tests
 
 # ruff: mistakes and dead code; pylint's similarity check: no concept written twice (5+ repeated lines)
 lint: setup
