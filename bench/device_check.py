@@ -37,6 +37,7 @@ from matting_render.decode import decode_folder  # noqa: E402
 from matting_render.devices import DEVICE_CHOICES, DEVICE_SETTINGS, choose_device  # noqa: E402
 from matting_render.errors import InputError  # noqa: E402
 from matting_render.models import centre, procedural  # noqa: E402
+from matting_render.recipe import MatteRecipe  # noqa: E402
 from matting_render.render import MatteView, render_calibration  # noqa: E402
 
 FLOW_EPS = 1e-4           # px: "the same flow" (float32 round-off of flows of up to a few hundred px)
@@ -95,7 +96,8 @@ def views(n: int, tmp: Path) -> list[MatteView]:
         R = turn @ (TILT if i % 2 else np.eye(3))
         t = [POSE_T[0] + 6.0 * (i % 3 - 1), POSE_T[1] + 4.0 * ((i // 3) % 3 - 1), POSE_T[2]]
         out.append(MatteView(mesh_path=str(bottle if i % 2 else sphere), R=R.tolist(), t=t, K=K, width=W, height=H,
-                             out_dir=str(tmp / f"view_{i}"), screen_depth=SCREEN, rho_samples=16))
+                             out_dir=str(tmp / f"view_{i}"), screen_depth=SCREEN,
+                             recipe=MatteRecipe(rho_samples=16)))
     return out
 
 

@@ -72,7 +72,7 @@ def main():
                              "height": cfg.camera.height, "workers": w, "views": views,
                              "seconds": res["seconds"], "seconds_per_view": spv, "views_per_hour": 3600.0 / spv,
                              "stage_seconds_per_view": stages, "rgb_samples": cfg.render.rgb_samples,
-                             "rho_samples": cfg.render.rho_samples, "scene": kind,
+                             "rho_samples": cfg.render.matte.rho_samples, "scene": kind,
                              "objects_per_image": cfg.scene.objects_per_image[1],
                              "distractors": cfg.scene.distractors[1], "device": device})
                 print(f"{name:13s} {recipe:21s} {cfg.camera.width}x{cfg.camera.height} workers {w}: {spv:6.2f} s/view "

@@ -38,6 +38,7 @@ from matting_render.devices import DEVICE_CHOICES, choose_device_or_exit  # noqa
 from matting_render.graycode import CodeSpace  # noqa: E402
 from matting_render.io import read_json  # noqa: E402
 from matting_render.models import centre, procedural  # noqa: E402
+from matting_render.recipe import MatteRecipe  # noqa: E402
 from matting_render.render import MatteView, render_calibration  # noqa: E402
 
 W, H = 640, 480
@@ -49,16 +50,17 @@ TILT = trimesh.transformations.rotation_matrix(np.radians(70), [1, 0, 0])[:3, :3
 def recipes(mesh, R, out):
     """{recipe name: MatteView}: this project's, the same before issue 13, the published one."""
     ours = MatteView(mesh_path=str(mesh), R=R, t=POSE_T, K=K, width=W, height=H, out_dir=str(out / "ours"),
-                     screen_depth=SCREEN, rho_samples=16)
-    before = dataclasses.replace(ours, out_dir=str(out / "before"), stacked=False, rho_estimator="glass",
-                                 rho_samples=64, rho_noise_threshold=0.0)
+                     screen_depth=SCREEN, recipe=MatteRecipe(rho_samples=16))
+    before = dataclasses.replace(ours, out_dir=str(out / "before"), recipe=MatteRecipe(
+        rho_samples=64, rho_noise_threshold=0.0, stack_frames=False, rho_estimator="glass"))
     published = MatteView(mesh_path=str(mesh), R=R, t=POSE_T, K=K, width=W, height=H,
-                          out_dir=str(out / "published"), screen_depth=SCREEN, subpixel=1, margin=0,
+                          out_dir=str(out / "published"), screen_depth=SCREEN,
                           packed=False, inverse=False, code_kind="binary", code_bsdf="glass", code_samples=50,
-                          rho_samples=50, roughness=0.05, max_bounces=10, full_frame=True, stacked=False,
-                          rho_estimator="glass", rho_noise_threshold=0.0)
+                          roughness=0.05, max_bounces=10, full_frame=True,
+                          recipe=MatteRecipe(rho_samples=50, rho_noise_threshold=0.0, stack_frames=False,
+                                             rho_estimator="glass", code_subpixel=1, code_margin=0))
     # the sample count at which the bottle's rho (a hollow shell: more reflected light) matches the error before
-    ours32 = dataclasses.replace(ours, out_dir=str(out / "ours32"), rho_samples=32)
+    ours32 = dataclasses.replace(ours, out_dir=str(out / "ours32"), recipe=MatteRecipe(rho_samples=32))
     return {"this project": ours, "this project, rho 32": ours32, "before issue 13": before, "published": published}
 
 
@@ -103,7 +105,7 @@ def measure(name, recipe, view, threads, truth=None, truth_rho=None, device="cpu
     render_s = float(np.mean([i["seconds"] for i in steady]))
     row = {"mesh": name, "recipe": recipe, "renders": infos[-1]["renders"], "render_s": render_s,
            "decode_s": dec, "view_s": render_s + dec, "first_view_s": infos[0]["seconds"], "process_s": wall,
-           "roi": infos[-1]["roi"], "seconds_per_frame_kind": kinds, "rho_samples": view.rho_samples}
+           "roi": infos[-1]["roi"], "seconds_per_frame_kind": kinds, "rho_samples": view.recipe.rho_samples}
     if truth is not None:
         row.update(flow_errors(matte, *truth))
     if recipe != "published":    # the published rho is white / its own max: another quantity
@@ -160,7 +162,8 @@ def main():
                 truth_rho = sphere_rho_truth
             else:   # no exact rho for the bottle: the Glass BSDF at 1024 samples
                 ref = dataclasses.replace(views["before issue 13"], out_dir=str(tmp / name / "ref"),
-                                          rho_samples=1024)
+                                          recipe=dataclasses.replace(views["before issue 13"].recipe,
+                                                                     rho_samples=1024))
                 render_calibration([ref], threads=args.threads, device=device)
                 ref_matte = decode_folder(ref.out_dir)
                 truth_rho = (ref_matte.rho, ref_matte.mask)

@@ -27,7 +27,8 @@ import numpy as np  # noqa: E402
 
 from matting_render.graycode import CodeSpace, frame_plan, manifest  # noqa: E402
 from matting_render.io import write_gray_exr, write_json, write_rgb_exr  # noqa: E402
-from matting_render.render import RHO_MIN_SAMPLES, MatteView, from_dict  # noqa: E402
+from matting_render.recipe import RHO_MIN_SAMPLES  # noqa: E402
+from matting_render.render import MatteView, from_dict  # noqa: E402
 
 # Ground truth: every path runs to max_bounces (no Russian roulette), see bcommon.setup_cycles.
 BOUNCE_SETTINGS = ("max_bounces", "transmission_bounces", "glossy_bounces", "transparent_max_bounces",
@@ -95,12 +96,12 @@ def roi_of(view: MatteView, verts_mm) -> list[int]:
 
 def adaptive_rho(view: MatteView) -> bool:
     """Adaptive sampling pays only beyond its minimum sample count."""
-    return view.rho_noise_threshold > 0 and view.rho_samples > RHO_MIN_SAMPLES
+    return view.recipe.rho_noise_threshold > 0 and view.recipe.rho_samples > RHO_MIN_SAMPLES
 
 
 def splits_rho(view: MatteView) -> bool:
     """The split rho needs the stack's front layer and the refraction-only code BSDF."""
-    return view.stacked and view.rho_estimator == "split" and view.code_bsdf == "refraction"
+    return view.recipe.stack_frames and view.recipe.rho_estimator == "split" and view.code_bsdf == "refraction"
 
 
 def render_frames(stage: Stage, obj, view: MatteView, cs: CodeSpace, out: Path, stage_s: dict) -> tuple[int, dict]:
@@ -121,7 +122,7 @@ def render_frames(stage: Stage, obj, view: MatteView, cs: CodeSpace, out: Path, 
     frames = frame_plan(cs, view.packed, view.inverse)
     bc.set_switch(obj, "mr_glass", 0.0)
     scene.cycles.samples = view.code_samples
-    if view.stacked:
+    if view.recipe.stack_frames:
         # Every code frame, white and black in one render: a stack of see-through layers, a light group each.
         bc.set_hidden(screen.obj, True)
         names = stage.stack.show(view.K, cs, view.screen_depth, frames, view.packed)
@@ -158,11 +159,11 @@ def render_frames(stage: Stage, obj, view: MatteView, cs: CodeSpace, out: Path, 
         stage.stack.front_opaque(True, remainder=True)
     # rho: the Glass BSDF in front of the white screen, many samples (the only stochastic frame).
     bc.set_switch(obj, "mr_glass", 1.0)
-    c.samples = view.rho_samples
+    c.samples = view.recipe.rho_samples
     c.use_adaptive_sampling = adaptive_rho(view)
     if c.use_adaptive_sampling:
-        c.adaptive_threshold = view.rho_noise_threshold
-        c.adaptive_min_samples = min(view.rho_samples, RHO_MIN_SAMPLES)
+        c.adaptive_threshold = view.recipe.rho_noise_threshold
+        c.adaptive_min_samples = min(view.recipe.rho_samples, RHO_MIN_SAMPLES)
     rho = render("rho.exr")["Combined"][..., :3]
     c.use_adaptive_sampling = False
     if split:
@@ -187,9 +188,9 @@ def render_frames(stage: Stage, obj, view: MatteView, cs: CodeSpace, out: Path, 
 
 def view_manifest(view: MatteView, cs: CodeSpace, roi: list[int], extra: dict) -> dict:
     renderer = {"engine": "CYCLES", "blender": bpy.app.version_string, "code_samples": view.code_samples,
-                "rho_samples": view.rho_samples,
-                "rho_noise_threshold": view.rho_noise_threshold if adaptive_rho(view) else 0.0,
-                "frames_stacked": view.stacked, "rho_estimator": "split" if splits_rho(view) else "glass",
+                "rho_samples": view.recipe.rho_samples,
+                "rho_noise_threshold": view.recipe.rho_noise_threshold if adaptive_rho(view) else 0.0,
+                "frames_stacked": view.recipe.stack_frames, "rho_estimator": "split" if splits_rho(view) else "glass",
                 "bsdf_code": view.code_bsdf, "bsdf_rho": "glass", "ior": view.ior,
                 "screen_depth_mm": view.screen_depth, "pixel_filter": "gaussian 0.01 (pixel centre)"}
     return manifest(cs, view.packed, "exr", roi=roi, inverse=view.inverse, rho="rho.exr", rho_reference=None,
@@ -204,7 +205,7 @@ def render_view(stage: Stage, view: MatteView) -> dict:
     for attr in BOUNCE_SETTINGS:
         setattr(stage.scene.cycles, attr, view.max_bounces)
     stage.scene.cycles.seed = view.seed
-    cs = CodeSpace(W, H, view.subpixel, view.margin, view.code_kind)
+    cs = CodeSpace(W, H, view.recipe.code_subpixel, view.recipe.code_margin, view.code_kind)
     stage.screen.place(view.K, cs, view.screen_depth)   # the stack places its own layers
     roi = roi_of(view, np.asarray(tm.vertices))
     bc.set_border(stage.scene, None if roi == [0, 0, W, H] else roi, W, H)

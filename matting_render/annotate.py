@@ -32,6 +32,7 @@ from .config import RenderConfig, SceneConfig
 from .devices import DEVICE_CHOICES, DEVICE_HELP, choose_device
 from .errors import InputError
 from .models import check_watertight, closed_surface, open_edge_count
+from .recipe import RHO_ESTIMATORS, MatteRecipe
 from .render import DEFAULT_WORKERS
 
 RECORDS = ".annotate"                      # per-image records, inside each scene folder
@@ -48,15 +49,15 @@ class Options:
     screen_offset_mm: float = SceneConfig.screen_offset_mm   # screen this far behind the bounding sphere
     screen_depth_mm: float | None = None                     # or a fixed camera z for every instance
     ior: float | None = None                 # None: models/objects.yaml's per object, else RenderConfig.ior
-    rho_samples: int = RenderConfig.rho_samples
-    code_subpixel: int = RenderConfig.code_subpixel
-    code_margin: int = RenderConfig.code_margin
+    recipe: MatteRecipe = MatteRecipe()      # the matte settings, as a dataset config's `render:` keys
     crease_deg: float = RenderConfig.crease_deg   # shading normals (docs/RENDERING.md, "Shading normals")
     models_dir: str | None = None
     repair: bool = False
 
     def settings(self) -> dict:
-        d = dataclasses.asdict(self)
+        """The options flat (the recipe's keys in place of `recipe`), as a record keeps them."""
+        d = {k2: v2 for k, v in dataclasses.asdict(self).items()
+             for k2, v2 in (v.items() if k == "recipe" else [(k, v)])}
         d["models_dir"] = str(Path(self.models_dir).resolve()) if self.models_dir else None
         return d
 
@@ -238,9 +239,11 @@ def check_unit(unit: Unit, opts: Options, resume: bool) -> Unit | None:
     replace (any, without --resume; the dataset's own, with it) and an image annotated with other settings."""
     rec = read_record(unit.record)
     live = {k for k in rec["instances"] if has_outputs(unit.first, k)} if rec else set()
-    if live and rec.get("settings") != opts.settings():   # the image's finished instances were made otherwise
-        was, now = rec.get("settings") or {}, opts.settings()
-        diff = ", ".join(f"{k} {was.get(k)!r} there, {now[k]!r} now" for k in now if was.get(k) != now[k])
+    now = opts.settings()   # a key a record lacks (an option added since) counts as its default, as that run used
+    was = dict(Options().settings(), **(rec.get("settings") or {})) if rec else {}
+    changed = [k for k in now if was.get(k) != now[k]]
+    if live and changed:   # the image's finished instances were made otherwise
+        diff = ", ".join(f"{k} {was.get(k)!r} there, {now[k]!r} now" for k in changed)
         raise InputError(unit.record, f"annotated with other settings ({diff}); rerun with those, or delete "
                                       "this split's annotations to start over")
     ours = (set(rec["instances"]) if rec else set()) | set(read_pending(unit))
@@ -305,10 +308,10 @@ class Annotator:
         image = SceneImage(out_dir=str(work / "scene"), K=K, width=w, height=h, screen_depth=max(unit.screens),
                            background=str(work / "background.png"), world_color=[0.0, 0.0, 0.0],
                            world_strength=0.0, rgb_samples=1, denoise=False, objects=objects,
-                           margin=opts.code_margin)
+                           margin=opts.recipe.code_margin)
         views = [MatteView(mesh_path=o.mesh_path, R=o.R, t=o.t, K=K, width=w, height=h,
-                           out_dir=str(work / f"matte_{k}"), screen_depth=s, ior=o.ior, subpixel=opts.code_subpixel,
-                           margin=opts.code_margin, rho_samples=opts.rho_samples, crease_deg=opts.crease_deg)
+                           out_dir=str(work / f"matte_{k}"), screen_depth=s, ior=o.ior, recipe=opts.recipe,
+                           crease_deg=opts.crease_deg)
                  for k, (o, s) in enumerate(zip(objects, unit.screens))]
         return image, views
 
@@ -368,7 +371,7 @@ class Annotator:
         matte, man = write_matte(inst.path("flow"), inst.path("rho"), frames)
         write_png(inst.path("mask_matte"), matte.mask.astype(np.uint8) * 255)
         m = self.models[inst.obj_id]
-        rfa = rfa_entry(inst.obj_id, screen, m.ior, man, matte, self.opts.rho_samples, blender,
+        rfa = rfa_entry(inst.obj_id, screen, m.ior, man, matte, self.opts.recipe, blender,
                         crease_deg=self.opts.crease_deg, device=self.device)
         rfa["annotate"] = {"model": relative(m.file, self.root), "repair": m.repair,
                            "screen": (f"bounding sphere + {self.opts.screen_offset_mm:g} mm"
@@ -556,9 +559,17 @@ def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, 
               help="Fixed screen depth (camera z, mm) instead; must be behind every object.")
 @click.option("--ior", type=click.FloatRange(min=1.0), default=None,
               help=f"Index of refraction [default: models/objects.yaml's, else {RenderConfig.ior:g}].")
-@click.option("--rho-samples", type=click.IntRange(min=1), default=Options.rho_samples, show_default=True,
+@click.option("--rho-samples", type=click.IntRange(min=1), default=MatteRecipe.rho_samples, show_default=True,
               help="Cycles samples per pixel of rho.")
-@click.option("--code-margin", type=click.IntRange(min=0), default=Options.code_margin, show_default=True,
+@click.option("--rho-noise-threshold", type=click.FloatRange(0.0, 1.0), default=MatteRecipe.rho_noise_threshold,
+              show_default=True, help="Cycles adaptive sampling of rho (0: --rho-samples in every pixel).")
+@click.option("--rho-estimator", type=click.Choice(RHO_ESTIMATORS), default=MatteRecipe.rho_estimator,
+              show_default=True, help="split: exact principal path + sampled reflections; glass: all sampled.")
+@click.option("--stack-frames/--no-stack-frames", default=MatteRecipe.stack_frames, show_default=True,
+              help="Code, white and black frames in one render (else one render each).")
+@click.option("--code-subpixel", type=click.IntRange(1, 16), default=MatteRecipe.code_subpixel, show_default=True,
+              help="Code-space texels per pixel.")
+@click.option("--code-margin", type=click.IntRange(min=0), default=MatteRecipe.code_margin, show_default=True,
               help="Pixels the Gray-code screen reaches beyond each image border.")
 @click.option("--crease-deg", type=click.FloatRange(0.0, 180.0), default=Options.crease_deg, show_default=True,
               help="Shading normals: edges bent more than this are sharp (180: keep every file normal).")
@@ -574,16 +585,17 @@ def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, 
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help=f"[default: DATASET/{REPORT}]")
 @click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True, help=DEVICE_HELP)
 def annotate_cmd(dataset, split, models_dir, obj_ids, min_visib, screen_offset_mm, screen_depth_mm, ior,
-                 rho_samples, code_margin, crease_deg, workers, shard, resume, chunk, repair, min_iou, report,
-                 device):
+                 rho_samples, rho_noise_threshold, rho_estimator, stack_frames, code_subpixel, code_margin,
+                 crease_deg, workers, shard, resume, chunk, repair, min_iou, report, device):
     """Refractive mattes (flow, rho, xyz, mask_matte) for the GT poses of an existing BOP dataset."""
     from .dataset import parse_shard
 
     if screen_offset_mm is not None and screen_depth_mm is not None:
         raise click.UsageError("give --screen-offset-mm or --screen-depth-mm, not both")
     opts = Options(screen_offset_mm=Options.screen_offset_mm if screen_offset_mm is None else screen_offset_mm,
-                   screen_depth_mm=screen_depth_mm, ior=ior, rho_samples=rho_samples, code_margin=code_margin,
-                   crease_deg=crease_deg, models_dir=models_dir, repair=repair)
+                   screen_depth_mm=screen_depth_mm, ior=ior, crease_deg=crease_deg, models_dir=models_dir,
+                   repair=repair, recipe=MatteRecipe(rho_samples, rho_noise_threshold, stack_frames, rho_estimator,
+                                                     code_subpixel, code_margin))
     res = annotate_dataset(dataset, split, opts, obj_ids, min_visib, workers, parse_shard(shard), resume, chunk,
                            report, device=device)
     echo_result(dataset, split, res)

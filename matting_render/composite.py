@@ -118,6 +118,7 @@ def combined_rgb(path) -> np.ndarray:
 def calibration_view(dataset, inst, out_dir, rho_samples: int, screen_image):
     """The calibration job that renders instance `inst` alone over `screen_image` shown on its screen."""
     from . import bop
+    from .recipe import MatteRecipe
     from .render import MatteView
 
     path, where = inst.json_path("scene_rfa"), f"image {inst.im_id} instance {inst.gt_index}"
@@ -127,8 +128,9 @@ def calibration_view(dataset, inst, out_dir, rho_samples: int, screen_image):
     return MatteView(
         mesh_path=str(bop.model_path(dataset, inst.obj_id)), R=inst.R.tolist(), t=inst.t.tolist(),
         K=inst.K.tolist(), width=inst.width, height=inst.height, out_dir=str(out_dir),
-        screen_depth=float(rfa["screen_depth_mm"]), ior=float(rfa["ior"]), subpixel=int(rfa["code"]["subpixel"]),
-        margin=int(rfa["code"]["margin"]), rho_samples=rho_samples, screen_images=[str(screen_image)])
+        screen_depth=float(rfa["screen_depth_mm"]), ior=float(rfa["ior"]), screen_images=[str(screen_image)],
+        recipe=MatteRecipe(rho_samples=rho_samples, code_subpixel=int(rfa["code"]["subpixel"]),
+                           code_margin=int(rfa["code"]["margin"])))
 
 
 def compare_with_render(inst, frames_dir: Path, background: np.ndarray) -> dict:

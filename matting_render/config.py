@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError
+from .normals import CREASE_DEG
+from .recipe import RHO_ESTIMATORS, MatteRecipe
 from .validation import boolean, check_keys, choice, err, number, number_range, read_yaml, section, string
 
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -84,15 +86,15 @@ class RenderConfig:
     rgb_samples: int = 64
     denoise: bool = True
     denoise_quality: str | None = None        # OpenImageDenoise: high (None) | balanced | fast
-    rho_samples: int = 16                     # with the split estimator: the sampled reflections only
-    rho_noise_threshold: float = 0.003        # Cycles adaptive sampling of rho (0: rho_samples in every pixel)
-    stack_frames: bool = True                 # code/white/black frames in one render (False: one render each)
-    rho_estimator: str = "split"              # split: exact principal path + sampled reflections; glass: sampled
-    code_subpixel: int = 4
-    code_margin: int = 64
+    matte: MatteRecipe = MatteRecipe()       # the matte's keys (rho_samples ... code_margin), flat in the YAML
     light_count: tuple[int, int] = (1, 3)
     world_strength: tuple[float, float] = (0.2, 1.0)
-    crease_deg: float = 30.0                  # shading normals: smooth up to this dihedral angle, split beyond
+    crease_deg: float = CREASE_DEG            # shading normals: smooth up to this dihedral angle, split beyond
+
+    def to_dict(self) -> dict:
+        """The `render:` section as the YAML has it: the recipe's keys flat, in place of `matte`."""
+        d = dataclasses.asdict(self)
+        return {k2: v2 for k, v in d.items() for k2, v2 in (v.items() if k == "matte" else [(k, v)])}
 
 
 @dataclass(frozen=True)
@@ -108,7 +110,7 @@ class DatasetConfig:
     path: str = ""                            # the YAML it was read from (for messages)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return dict(dataclasses.asdict(self), render=self.render.to_dict())
 
     def with_views(self, views: int) -> DatasetConfig:
         splits = {k: dataclasses.replace(s, views=views) for k, s in self.splits.items()}
@@ -238,21 +240,29 @@ def _parse_scene(P: Path, data) -> SceneConfig:
 
 
 def _parse_render(P: Path, data) -> RenderConfig:
-    render = section(P, "render", data, RenderConfig, {
+    """The `render:` section: the recipe's keys into a MatteRecipe, the others into the RenderConfig that holds it."""
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise err(P, "render", f"expected a mapping, got {type(data).__name__}")
+    recipe_keys = {f.name for f in dataclasses.fields(MatteRecipe)}
+    check_keys(P, "render", data, {f.name for f in dataclasses.fields(RenderConfig)} - {"matte"} | recipe_keys)
+    matte = section(P, "render", {k: v for k, v in data.items() if k in recipe_keys}, MatteRecipe, {
+        "rho_samples": lambda w, v: number(P, w, v, int, 1),
+        "rho_noise_threshold": lambda w, v: number(P, w, v, float, 0.0, 1.0),
+        "stack_frames": lambda w, v: boolean(P, w, v),
+        "rho_estimator": lambda w, v: choice(P, w, v, RHO_ESTIMATORS),
+        "code_subpixel": lambda w, v: number(P, w, v, int, 1, 16),
+        "code_margin": lambda w, v: number(P, w, v, int, 0)})
+    render = section(P, "render", {k: v for k, v in data.items() if k not in recipe_keys}, RenderConfig, {
         "ior": lambda w, v: number(P, w, v, float, 1.0),
         "backgrounds": lambda w, v: choice(P, w, v, ("procedural", "dir")),
         "rgb_samples": lambda w, v: number(P, w, v, int, 1),
         "denoise": lambda w, v: boolean(P, w, v),
         "denoise_quality": lambda w, v: None if v is None else choice(P, w, v, ("high", "balanced", "fast")),
-        "rho_samples": lambda w, v: number(P, w, v, int, 1),
-        "rho_noise_threshold": lambda w, v: number(P, w, v, float, 0.0, 1.0),
-        "stack_frames": lambda w, v: boolean(P, w, v),
-        "rho_estimator": lambda w, v: choice(P, w, v, ("split", "glass")),
-        "code_subpixel": lambda w, v: number(P, w, v, int, 1, 16),
-        "code_margin": lambda w, v: number(P, w, v, int, 0),
         "light_count": lambda w, v: number_range(P, w, v, int, 0),
         "world_strength": lambda w, v: number_range(P, w, v, float, 0.0),
         "crease_deg": lambda w, v: number(P, w, v, float, 0.0, 180.0)})
+    render = dataclasses.replace(render, matte=matte)
     if render.backgrounds == "dir":
         if not render.backgrounds_dir:
             raise InputError(P, "render.backgrounds is 'dir' but render.backgrounds_dir is not set")

@@ -150,7 +150,7 @@ class Renderer:
             write_png(work / "background.png", (bg * 255 + 0.5).astype(np.uint8))
         image = SceneImage(
             out_dir=str(work), K=cam.K, width=cam.width, height=cam.height, screen_depth=s.screen_depth,
-            background=str(work / "background.png"), margin=cfg.render.code_margin, world_color=s.world_color,
+            background=str(work / "background.png"), margin=cfg.render.matte.code_margin, world_color=s.world_color,
             world_strength=s.world_strength, lights=s.lights, distractors=s.distractors,
             objects=[SceneObject(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, ior=self.models[i.obj_id].ior,
                                   crease_deg=cfg.render.crease_deg)
@@ -159,11 +159,8 @@ class Renderer:
             denoise_quality=cfg.render.denoise_quality or "high", tabletop=s.tabletop)
         views = [MatteView(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, K=cam.K, width=cam.width,
                            height=cam.height, out_dir=str(work / f"matte_{k}"), screen_depth=s.screen_depth,
-                           ior=self.models[i.obj_id].ior, subpixel=cfg.render.code_subpixel,
-                           margin=cfg.render.code_margin, rho_samples=cfg.render.rho_samples,
-                           crease_deg=cfg.render.crease_deg, stacked=cfg.render.stack_frames,
-                           rho_noise_threshold=cfg.render.rho_noise_threshold,
-                           rho_estimator=cfg.render.rho_estimator)
+                           ior=self.models[i.obj_id].ior, recipe=cfg.render.matte,
+                           crease_deg=cfg.render.crease_deg)
                  for k, i in enumerate(s.instances)]
         return image, views
 
@@ -248,7 +245,7 @@ class Renderer:
         gt = {"cam_R_m2c": [float(x) for x in np.ravel(inst.R)], "cam_t_m2c": [float(x) for x in inst.t],
               "obj_id": int(inst.obj_id)}
         info = gt_info(mask, visib, idx > 0, *amodal_extent(mask, K, inst.R, inst.t, m.mesh))
-        rfa = rfa_entry(inst.obj_id, screen_depth, m.ior, man, matte, cfg.render.rho_samples, blender,
+        rfa = rfa_entry(inst.obj_id, screen_depth, m.ior, man, matte, cfg.render.matte, blender,
                         rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise,
                         denoise_quality=cfg.render.denoise_quality or "high", crease_deg=cfg.render.crease_deg,
                         device=self.device)
@@ -277,15 +274,16 @@ def write_matte(flow_path, rho_path, frames: Path):
     return matte, man
 
 
-def rfa_entry(obj_id: int, screen_depth: float, ior: float, man: dict, matte, rho_samples: int, blender: str,
+def rfa_entry(obj_id: int, screen_depth: float, ior: float, man: dict, matte, recipe, blender: str,
               **renderer) -> dict:
-    """An instance's scene_rfa.json entry (docs/FORMATS.md); `renderer`: further renderer settings to record."""
+    """An instance's scene_rfa.json entry (docs/FORMATS.md): the recipe (`recipe.MatteRecipe`) as Blender applied
+    it (its frame manifest: adaptive sampling only above RHO_MIN_SAMPLES); `renderer`: further settings to record."""
     made = man.get("renderer", {})
     code_samples = int(made.get("code_samples", 1))
     how = {k: made[k] for k in ("rho_estimator", "rho_noise_threshold", "frames_stacked") if k in made}
     return {"obj_id": int(obj_id), "screen_depth_mm": float(screen_depth), "ior": float(ior), "code": man["code"],
             "renderer": {"engine": "CYCLES", "blender": blender, "code_samples": code_samples,
-                         "rho_samples": int(rho_samples), "bsdf_code": "refraction", "bsdf_rho": "glass", **how,
+                         "rho_samples": int(recipe.rho_samples), "bsdf_code": "refraction", "bsdf_rho": "glass", **how,
                          **renderer},
             "valid_px": int((matte.valid & matte.mask).sum())}
 
@@ -385,8 +383,8 @@ def _comparable(fingerprint: dict) -> dict:
     from .config import RenderConfig, SceneConfig
 
     fp = _drop_unset(fingerprint)
-    for name, defaults in (("scene", SceneConfig()), ("render", RenderConfig())):
-        default = _drop_unset(json.loads(json.dumps(dataclasses.asdict(defaults))))
+    for name, defaults in (("scene", dataclasses.asdict(SceneConfig())), ("render", RenderConfig().to_dict())):
+        default = _drop_unset(json.loads(json.dumps(defaults)))
         if isinstance(fp.get(name), dict):
             fp[name] = {k: v for k, v in fp[name].items() if k not in default or default[k] != v}
     return fp

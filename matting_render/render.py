@@ -27,6 +27,7 @@ from pathlib import Path
 
 from .errors import InputError
 from .normals import CREASE_DEG, warn_once
+from .recipe import RHO_ESTIMATORS, MatteRecipe
 from .scene import Distractor, Light  # the sampler's records travel to Blender as they are
 
 REPO = Path(__file__).resolve().parent.parent
@@ -35,13 +36,6 @@ REPO = Path(__file__).resolve().parent.parent
 # 2.77 s a view against 3.20 s with one process (docs/RENDERING.md).
 DEFAULT_WORKERS = 2
 BLENDER_SCRIPTS = REPO / "blender_scripts"
-
-
-# rho: Cycles' adaptive sampling stops a pixel once its noise estimate is below this (after RHO_MIN_SAMPLES);
-# measured on the analytic sphere at 64 samples: the same error against the exact rho, 20 % less time (pixels
-# that see the screen directly stop at once). docs/RENDERING.md.
-RHO_NOISE_THRESHOLD = 0.003
-RHO_MIN_SAMPLES = 16
 
 
 @dataclass
@@ -57,10 +51,10 @@ class MatteView:
     out_dir: str       # frame folder written here (frames + manifest.json)
     screen_depth: float  # mm, camera z of the screen plane
     ior: float = 1.5
-    subpixel: int = 4
-    margin: int = 64
+    recipe: MatteRecipe = MatteRecipe()   # the dataset's or annotation's matte settings, whole
+    crease_deg: float = CREASE_DEG  # shading normals split where faces meet at more (matting_render.normals)
+    # the published recipe's knobs (bench/render_matte.py); every dataset renders with these defaults
     packed: bool = True
-    rho_samples: int = 64
     roi_margin: int = 4   # px around the projected mesh box
     full_frame: bool = False  # render the whole image instead of the ROI (bench of the published recipe)
     code_bsdf: str = "refraction"  # "refraction" (deterministic, 1 spp) or "glass"
@@ -70,10 +64,6 @@ class MatteView:
     roughness: float = 0.0         # glass roughness (the published recipe uses 0.05)
     max_bounces: int = 32
     screen_images: list = field(default_factory=list)  # images shown on the screen, one extra frame each
-    crease_deg: float = CREASE_DEG  # shading normals split where faces meet at more (matting_render.normals)
-    stacked: bool = True           # code, white and black frames in one render (bcommon.ScreenStack)
-    rho_noise_threshold: float = RHO_NOISE_THRESHOLD  # Cycles adaptive sampling of rho; 0: rho_samples everywhere
-    rho_estimator: str = "split"   # "split": exact principal path + sampled reflections; "glass": Glass BSDF alone
     seed: int = 0                  # Cycles' sampling seed (bench/device_check.py: a second seed, the noise floor)
 
 
@@ -245,8 +235,8 @@ def _check_views(views: list[MatteView]) -> None:
     for v in views:
         if not Path(v.mesh_path).is_file():
             raise InputError(v.mesh_path, "mesh file not found")
-        if v.rho_estimator not in ("split", "glass"):
-            raise InputError(v.out_dir, f"rho_estimator must be 'split' or 'glass', got {v.rho_estimator!r}")
+        if v.recipe.rho_estimator not in RHO_ESTIMATORS:
+            raise InputError(v.out_dir, f"rho_estimator must be 'split' or 'glass', got {v.recipe.rho_estimator!r}")
 
 
 def render_calibration(views: list[MatteView], threads: int = 0, quiet: bool = True, work_dir=None,

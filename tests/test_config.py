@@ -159,3 +159,29 @@ def test_resume_accepts_keys_added_later_at_their_defaults(tmp_path):
     with pytest.raises(InputError, match="rendered with a different config") as e:
         _prepare(cfg, out, resume=True)
     assert "demo.yaml" in str(e.value)
+
+
+def test_one_matte_recipe_for_render_annotate_and_the_blender_job():
+    """The dataset config, annotate's options and the Blender job hold one frozen MatteRecipe: its fields are the
+    config's `render:` keys (flat, in render_config.json's order) and annotate's command-line options."""
+    import dataclasses
+
+    from click.testing import CliRunner
+
+    from matting_render.annotate import Options
+    from matting_render.cli import main
+    from matting_render.config import RenderConfig
+    from matting_render.recipe import MatteRecipe
+    from matting_render.render import MatteView
+
+    cfg = load_config(CONFIGS / "demo.yaml")
+    assert cfg.render.matte == MatteRecipe(rho_samples=1024, code_margin=32)
+    keys = list(cfg.to_dict()["render"])
+    assert keys[6:12] == [f.name for f in dataclasses.fields(MatteRecipe)] and keys[-1] == "crease_deg"
+    assert RenderConfig().matte == Options().recipe == MatteView("", [], [], [], 1, 1, "", 1.0).recipe
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.render.matte.rho_samples = 1
+    help_text = CliRunner().invoke(main, ["annotate", "--help"]).output
+    for f in dataclasses.fields(MatteRecipe):
+        assert "--" + f.name.replace("_", "-") in help_text
+    assert set(Options().settings()) >= {f.name for f in dataclasses.fields(MatteRecipe)}

@@ -291,11 +291,13 @@ def meshes(tmp_path_factory):
 def blender_mattes(meshes, tmp_path_factory):
     """Both rendered in one Blender process; (mattes, what it printed on stderr)."""
     from matting_render.decode import decode_folder
+    from matting_render.recipe import MatteRecipe
     from matting_render.render import MatteView, render_calibration
 
     root = tmp_path_factory.mktemp("frames")
     views = [MatteView(mesh_path=str(p), R=R.tolist(), t=T, K=K.tolist(), width=W, height=H,
-                       out_dir=str(root / name), screen_depth=SCREEN, ior=IOR, margin=MARGIN, rho_samples=64)
+                       out_dir=str(root / name), screen_depth=SCREEN, ior=IOR,
+                       recipe=MatteRecipe(code_margin=MARGIN, rho_samples=64))
              for name, (p, R) in meshes.items()]
     err = pyio.StringIO()
     with contextlib.redirect_stderr(err):

@@ -12,6 +12,7 @@ from matting_render.analytic import sphere_refraction, sphere_rho
 from matting_render.decode import decode_folder
 from matting_render.errors import InputError
 from matting_render.graycode import CodeSpace
+from matting_render.recipe import MatteRecipe
 from matting_render.render import (
     MatteView,
     SceneImage,
@@ -40,7 +41,7 @@ def renders(sphere_ply, tmp_path_factory):
     Ks = {"square": [[100.0, 0, 47.3], [0, 100.0, 35.8], [0, 0, 1]],
           "aspect": [[110.0, 0, 44.6], [0, 95.0, 37.1], [0, 0, 1]]}
     views = [MatteView(mesh_path=str(sphere_ply), R=np.eye(3).tolist(), t=CENTER, K=K, width=W, height=H,
-                       out_dir=str(root / name), screen_depth=SCREEN, rho_samples=64)
+                       out_dir=str(root / name), screen_depth=SCREEN, recipe=MatteRecipe(rho_samples=64))
              for name, K in Ks.items()]
     info = render_calibration(views)
     return {name: (K, root / name, i) for (name, K), i in zip(Ks.items(), info, strict=True)}
@@ -94,9 +95,11 @@ def recipes(sphere_ply, tmp_path_factory):
     root = tmp_path_factory.mktemp("recipes")
     K = [[100.0, 0, 47.3], [0, 100.0, 35.8], [0, 0, 1]]
     base = MatteView(mesh_path=str(sphere_ply), R=np.eye(3).tolist(), t=CENTER, K=K, width=W, height=H,
-                     out_dir="", screen_depth=SCREEN, rho_samples=16, rho_noise_threshold=0.0)
-    views = {"frames apart": dataclasses.replace(base, stacked=False, rho_estimator="glass"),
-             "stacked": dataclasses.replace(base, rho_estimator="glass"),
+                     out_dir="", screen_depth=SCREEN,
+                     recipe=MatteRecipe(rho_samples=16, rho_noise_threshold=0.0))
+    views = {"frames apart": dataclasses.replace(base, recipe=dataclasses.replace(
+                 base.recipe, stack_frames=False, rho_estimator="glass")),
+             "stacked": dataclasses.replace(base, recipe=dataclasses.replace(base.recipe, rho_estimator="glass")),
              "split": base}
     views = {k: dataclasses.replace(v, out_dir=str(root / k.replace(" ", "_"))) for k, v in views.items()}
     infos = render_calibration(list(views.values()))
@@ -154,7 +157,7 @@ def test_missing_mesh_is_a_clear_error(tmp_path):
 def test_unknown_rho_estimator_is_refused_before_blender(tmp_path):
     mesh = tmp_path / "m.ply"
     trimesh.creation.icosphere(subdivisions=1, radius=10).export(mesh)
-    view = dataclasses.replace(view_of(mesh, tmp_path), rho_estimator="exact")
+    view = dataclasses.replace(view_of(mesh, tmp_path), recipe=MatteRecipe(rho_estimator="exact"))
     with pytest.raises(InputError, match="rho_estimator must be 'split' or 'glass'"):
         render_calibration([view])
 
