@@ -35,8 +35,11 @@ RGB_CODECS = ("png", "jpeg")   # reflow6d.pack.RGB_CODECS, which imports torch: 
 @click.option("--per-object", is_flag=True,
               help="Train one model per object (as the authors' ReFlow6D code does) into OUT/<object name>/; "
                    "default: one class-aware model for all objects (GDRNPP).")
+@click.option("--stop-at", type=click.IntRange(min=1), default=None, metavar="N",
+              help="Stop after iteration N of the train.iterations schedule (checkpoint written); a later "
+                   "--resume continues the same schedule.")
 def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, device, seed, resume, ablation,
-              overrides, per_object):
+              overrides, per_object, stop_at):
     """Train ReFlow6D on one or several objects of a BOP folder with refractive mattes."""
     options = {"--iterations": ("train.iterations", iterations), "--batch-size": ("train.batch_size", batch_size),
                "--device": ("train.device", device), "--seed": ("train.seed", seed)}
@@ -45,7 +48,7 @@ def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, dev
     if ablation:
         check(cfg, " ".join(f"--ablation {a}" for a in ablation))
     for obj_specs, run_dir in plan_runs(data_root, objs, out_dir, per_object):
-        res = train(data_root, obj_specs, cfg, run_dir, resume=resume)
+        res = train(data_root, obj_specs, cfg, run_dir, resume=resume, stop_at=stop_at)
         if int(os.environ.get("RANK", "0")) == 0:
             for line in run_summary(res, run_dir):
                 click.echo(line)

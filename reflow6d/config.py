@@ -20,6 +20,8 @@ from matting_render.validation import boolean, check_keys, choice, err, number, 
 
 MODES = ("refractive", "geometric")
 AMP_MODES = ("none", "bf16")
+PNP_FLOW = ("raw", "tanh")
+PNP_INIT = ("torch", "gdrn")
 RESNETS = ("resnet18", "resnet34")
 ABLATIONS = ("no_flow", "no_rho", "no_composite", "geometric")
 BACKBONE_STRIDE = 32
@@ -39,6 +41,9 @@ class ModelConfig:
     pnp_coord2d: bool | str = "auto"  # 2D image coordinates into Patch-PnP; auto: geometric yes, refractive no
     pnp_mask: bool | str = "auto"     # the mask into Patch-PnP; auto: refractive yes (ReFlow6D), geometric no
     n_regions: int = 64            # surface regions (farthest-point samples): head classes and training targets
+    pnp_flow: str = "raw"          # flow into Patch-PnP: raw (map pixels) | tanh (bounded, scale-free: tanh(8f / map))
+    pnp_init: str = "torch"        # Patch-PnP init: torch (PyTorch's default) | gdrn (normal 0.001, FCs r / t 0.01)
+    pnp_detach: bool = False       # stop the pose losses' gradient at Patch-PnP's input (maps learn from their own)
 
 
 BBOX_TYPES = ("amodal_clip", "amodal", "visib")   # GDRNPP's MODEL.BBOX_TYPE, the box training crops centre on
@@ -92,6 +97,8 @@ class TrainConfig:
     device: str = "auto"           # auto | cpu | cuda | cuda:N
     amp: str = "none"              # none | bf16: the forward pass under bf16 autocast (losses in float32)
     channels_last: bool = True     # NHWC convolutions (what training always ran before the switch)
+    pnp_gt_iters: int = 0          # Patch-PnP reads the GT maps for the first N iterations (a warm start on exact maps)
+    grad_share_every: int = 100    # log each loss term's share of the backbone's gradient every N iterations (0: off)
 
 
 @dataclass
@@ -180,7 +187,8 @@ _WEIGHT = _float(0.0)
 FIELDS = {
     "model": {"backbone": _backbone, "backbone_ckpt": _str(), "pretrained": _bool, "head_channels": _head_channels,
               "mode": _choice(MODES), "use_flow": _bool, "use_rho": _bool, "class_aware": _bool,
-              "pnp_coord2d": _bool_or_auto, "pnp_mask": _bool_or_auto, "n_regions": _int(1)},
+              "pnp_coord2d": _bool_or_auto, "pnp_mask": _bool_or_auto, "n_regions": _int(1),
+              "pnp_flow": _choice(PNP_FLOW), "pnp_init": _choice(PNP_INIT), "pnp_detach": _bool},
     "data": {"split": _str(nonempty=True), "input_res": _input_res, "pad_scale": _float(0.0, lo_open=True),
              "dzi_scale": _float(0.0, 1.0, hi_open=True), "dzi_shift": _float(0.0),
              "bbox_type": _choice(BBOX_TYPES), "min_visib": _PROBABILITY,
@@ -192,7 +200,7 @@ FIELDS = {
               "weight_decay": _float(0.0), "warmup_iters": _int(0), "warmup_factor": _float(0.0, 1.0),
               "anneal_point": _float(0.0, 1.0), "log_every": _int(1), "ckpt_every": _int(1),
               "seed": _int(0, 2 ** 31 - 1), "device": _device, "amp": _choice(AMP_MODES),
-              "channels_last": _bool},
+              "channels_last": _bool, "pnp_gt_iters": _int(0), "grad_share_every": _int(0)},
 }
 
 
@@ -238,10 +246,16 @@ def config_from_dict(d, path="config", cross_checks: bool = True) -> Config:
     return cfg
 
 
+# model keys that change what a trained network computes, at the value checkpoints from before the key behaved as
+BEFORE_KEYS_EXISTED = {"pnp_flow": "raw"}
+
+
 def config_from_checkpoint(d, path) -> Config:
     """The config stored in a checkpoint (per-key checks only: it was trained already). Checkpoints from before
     n_regions was declared once also hold data.n_regions: dropped when it equals model.n_regions; loss keys
     that training alone reads and that were renamed since (loss.sym_step_deg) are dropped."""
+    if isinstance(d, dict) and isinstance(d.get("model"), dict):   # keys added since, as the network then was
+        d = dict(d, model={**BEFORE_KEYS_EXISTED, **d["model"]})
     if isinstance(d, dict) and isinstance(d.get("loss"), dict) and "sym_step_deg" in d["loss"]:
         d = dict(d, loss={k: v for k, v in d["loss"].items() if k != "sym_step_deg"})
     if isinstance(d, dict) and isinstance(d.get("data"), dict) and "n_regions" in d["data"]:

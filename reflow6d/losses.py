@@ -46,9 +46,13 @@ class PoseLossContext:
 POINTS_UNIT = 1000.0      # model points mm -> m in the rotation loss
 
 
+PM_COORDS = 3            # PyPMLoss returns 3 * the mean: "3 is for mean reduction on the point dim"
+
+
 def _point_matching(R_pred, R_gt, obj_index, ctx: PoseLossContext):
-    """PyPMLoss (L1, rotation only): mean |R_pred X - R_gt S X| over points and coordinates (metres), with the
-    symmetric GT rotation S that fits R_pred best."""
+    """PyPMLoss (L1, rotation only): 3 x mean |R_pred X - R_gt S X| over points and coordinates (metres), i.e. the
+    per-point L1 distance summed over x, y, z and averaged over points, with the symmetric GT rotation S that fits
+    R_pred best."""
     losses = []
     for b in range(R_pred.shape[0]):
         k = int(obj_index[b])
@@ -56,7 +60,7 @@ def _point_matching(R_pred, R_gt, obj_index, ctx: PoseLossContext):
         pred = pts @ R_pred[b].T                             # (P,3)
         gts = torch.einsum("sij,pj->spi", R_gt[b] @ syms, pts)  # (S,P,3)
         losses.append(torch.abs(gts - pred[None]).mean((-1, -2)).min())
-    return torch.stack(losses).mean()
+    return PM_COORDS * torch.stack(losses).mean()
 
 
 def predicted_pose(out: dict, batch: dict, t_unit: float):

@@ -37,6 +37,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 TORCHVISION_WEIGHTS = {"resnet18": "resnet18-f37072fd.pth", "resnet34": "resnet34-b627a593.pth"}
 HEAD_CONVS = 6           # conv3x3-GN-GELU blocks after the deconv (GDRNPP: 2 per stage, 3 stages)
 MM_PER_M = 1000.0        # xyz reaches Patch-PnP in metres, as GDRNPP's extents are
+PNP_FLOW_SCALE = 0.125   # model.pnp_flow tanh: flow / (this x map_res); 1/8 of the crop (4 px at map 32, about the
+#                          90th percentile of |flow| on the single-object data) maps to tanh(1) = 0.76
 
 
 # ------------------------------------------------------------------------------------------------ backbone
@@ -318,7 +320,7 @@ class RefractiveHead(nn.Module):
 
 
 class PatchPnP(nn.Module):
-    def __init__(self, cin: int, map_res: int):
+    def __init__(self, cin: int, map_res: int, init: str = "torch"):
         super().__init__()
         self.convs = nn.Sequential(*conv_gn(cin, 128, 2), *conv_gn(128, 128, 2), *conv_gn(128, 128, 2))
         side = -(-map_res // 8)
@@ -326,8 +328,9 @@ class PatchPnP(nn.Module):
                                 nn.Linear(1024, 256), nn.GELU())
         self.rot = nn.Linear(256, 6)
         self.trans = nn.Linear(256, 3)
-        # PyTorch's default init, not GDRN's ConvPnPNet one (normal 0.001, fc_r / fc_t 0.01): with it the
-        # 200-iteration overfit run kept a 72 deg rotation error (17 deg with this one); docs/MODEL.md
+        # model.pnp_init: PyTorch's default, or GDRN's ConvPnPNet one (normal 0.001, fc_r / fc_t 0.01); docs/MODEL.md
+        if init == "gdrn":
+            gdrn_init(self, [self.rot, self.trans])
 
     def forward(self, x):
         h = self.fc(self.convs(x))
@@ -398,7 +401,7 @@ class ReFlow6D(nn.Module):
         self.pnp_layout = pnp_layout(cfg)
         self.head = RefractiveHead(self.backbone.out_channels, cfg.head_channels,
                                    self.n_classes * sum(self.head_layout.values()))
-        self.pnp = PatchPnP(sum(c for _, c in self.pnp_layout), self.map_res)
+        self.pnp = PatchPnP(sum(c for _, c in self.pnp_layout), self.map_res, cfg.pnp_init)
         for name, value, default in (("xyz_min", xyz_min, -MM_PER_M / 2), ("xyz_size", xyz_size, MM_PER_M)):
             t = (torch.full((n_objects, 3), default) if value is None
                  else torch.from_numpy(np.array(value, dtype=np.float32).reshape(-1, 3)))
@@ -427,25 +430,32 @@ class ReFlow6D(nn.Module):
             out[name] = block if self.n_classes == 1 else block.reshape(B, self.n_classes, c, h, w)[rows, idx]
         return out
 
-    def pnp_input(self, out: dict, coord=None, obj_index=None):
-        """The Patch-PnP input from the network outputs, channels in `pnp_layout` order."""
+    def pnp_input(self, out: dict, coord=None, obj_index=None, maps=None):
+        """The Patch-PnP input from the network outputs, channels in `pnp_layout` order. `maps`: GT maps that
+        replace the predicted ones (train.pnp_gt_iters): mask, flow, rho, xyz as the loader's targets, regions as
+        per-pixel probabilities over the foreground regions."""
+        maps = maps or {}
         parts = []
         for name, _ in self.pnp_layout:
-            if name == "regions":   # GDRN: softmax over the foreground channels only
-                parts.append(torch.softmax(out["regions"][:, 1:], dim=1))
+            src = maps if name in maps else out
+            if name == "regions":   # GDR-Net: softmax over the foreground channels only
+                x = src["regions"] if name in maps else torch.softmax(out["regions"][:, 1:], dim=1)
             elif name == "xyz":     # GDRNPP denormalises by the extents; here back to model coordinates (m)
-                k = self._obj_index(obj_index, out["xyz"].shape[0], out["xyz"].device, "the xyz denormalisation")
+                k = self._obj_index(obj_index, src["xyz"].shape[0], src["xyz"].device, "the xyz denormalisation")
                 lo, size = self.xyz_min[k][:, :, None, None], self.xyz_size[k][:, :, None, None]
-                parts.append((out["xyz"] * size + lo) / MM_PER_M)
+                x = (src["xyz"] * size + lo) / MM_PER_M
             elif name == "coord2d":
                 if coord is None:
                     raise ValueError("this Patch-PnP input has the crop's 2D coordinate maps (coord)")
-                parts.append(coord.to(out["mask"].dtype))
+                x = coord.to(out["mask"].dtype)
+            elif name == "flow" and self.cfg.pnp_flow == "tanh":   # bounded and in fractions of the crop
+                x = torch.tanh(src["flow"] / (PNP_FLOW_SCALE * self.map_res))
             else:
-                parts.append(out[name])
+                x = src[name]
+            parts.append(x.detach() if self.cfg.pnp_detach else x)
         return torch.cat(parts, dim=1)
 
-    def forward(self, img, coord=None, obj_index=None):
+    def forward(self, img, coord=None, obj_index=None, pnp_maps=None):
         out = self.split_head(self.head(self.backbone(img)), obj_index)
         out["mask_logit"] = out.pop("mask")
         out["mask"] = torch.sigmoid(out["mask_logit"])
@@ -453,10 +463,18 @@ class ReFlow6D(nn.Module):
             out["rho"] = torch.sigmoid(out["rho"])
         # flow (the data loader's units, not bounded) and xyz (normalised model coordinates, GDRNPP's L1 target)
         # are regressed unsquashed
-        rot6d, site = self.pnp(self.pnp_input(out, coord, obj_index))
+        rot6d, site = self.pnp(self.pnp_input(out, coord, obj_index, pnp_maps))
         out["rot6d"], out["site"] = rot6d, site
         out["R_allo"] = geometry.rot6d_to_matrix(rot6d)
         return out
+
+
+def gt_pnp_maps(batch: dict, n_regions: int) -> dict:
+    """The loader's GT maps as Patch-PnP inputs (ReFlow6D.pnp_input's `maps`): regions one-hot over the
+    foreground (label 0 is background)."""
+    regions = F.one_hot(batch["regions"].long(), n_regions + 1)[..., 1:].permute(0, 3, 1, 2).float()
+    return {"mask": batch["mask"], "flow": batch["flow"], "rho": batch["rho"], "xyz": batch["xyz"],
+            "regions": regions}
 
 
 # ------------------------------------------------------------------------------------------------ inference

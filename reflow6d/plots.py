@@ -83,6 +83,6 @@ def plot_training_log(csv_path, png_path) -> bool:
         return False
     its = [float(r["iteration"]) for r in rows]
     series = [Series(k, its, [r.get(k) for r in rows], width=2.0 if k in THICK else 1.0)
-              for k in rows[0] if k not in NOT_PLOTTED]
+              for k in rows[0] if k not in NOT_PLOTTED and not k.startswith("gshare_")]
     line_plot(png_path, series, ylabel="loss terms, rotation error (deg)", log_y=True)
     return True

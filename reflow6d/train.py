@@ -366,44 +366,67 @@ def _log_row(run: _Run, done: int, out: dict, batch: dict, terms: dict, t0: floa
 
 
 # ------------------------------------------------------------------------------------------------ training
-def _step(run: _Run, batch: dict) -> tuple[dict, dict]:
-    """One optimiser step on `batch` (already on the device): (network outputs, loss terms)."""
+def gradient_shares(terms: dict, params) -> dict[str, float]:
+    """Each loss term's share of the gradient on `params` (the backbone's): |g_term| / sum of every term's |g|,
+    as `gshare_<term>` (one backward pass per term; the graph is kept for the step's own)."""
+    import torch
+
+    norms = {}
+    for name, value in terms.items():
+        if name == "total" or not value.requires_grad:
+            continue
+        grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
+        squares = [(g.float() ** 2).sum() for g in grads if g is not None]   # none: the term misses the backbone
+        norms[name] = float(torch.sqrt(sum(squares, torch.zeros(()))))
+    total = sum(norms.values()) or 1.0
+    return {f"gshare_{k}": v / total for k, v in norms.items()}
+
+
+def _step(run: _Run, batch: dict, iteration: int = 0) -> tuple[dict, dict, dict]:
+    """One optimiser step on `batch` (already on the device) at 0-based `iteration`: (network outputs, loss
+    terms, gradient shares: filled every train.grad_share_every iterations, on one process)."""
     import torch
 
     from .data import T_UNIT
     from .losses import compute_losses
+    from .model import gt_pnp_maps
 
     tc = run.cfg.train
     img = batch["img"].contiguous(memory_format=torch.channels_last) if tc.channels_last else batch["img"]
+    gt_maps = gt_pnp_maps(batch, run.cfg.model.n_regions) if iteration < tc.pnp_gt_iters else None
     with torch.autocast(run.device.type, torch.bfloat16, enabled=tc.amp == "bf16"):
-        out = run.net(img, batch["coord"], batch["obj_index"])
+        out = run.net(img, batch["coord"], batch["obj_index"], gt_maps)
     out = {k: v.float() for k, v in out.items()}     # the losses in float32 (bf16: no gradient scaling needed)
     terms = compute_losses(out, batch, run.cfg.loss, run.ctx, T_UNIT)
+    done = iteration + 1
+    shares = {}
+    if tc.grad_share_every and run.net is run.model and (done == 1 or done % tc.grad_share_every == 0):
+        shares = gradient_shares(terms, [p for p in run.model.backbone.parameters() if p.requires_grad])
     run.optim.zero_grad(set_to_none=True)
     terms["total"].backward()
     run.optim.step()
     run.sched.step()
-    return out, terms
+    return out, terms, shares
 
 
-def _loop(run: _Run, start: int, log: CsvLog, progress: bool) -> dict:
-    """Iterations start .. train.iterations: log every log_every (rank 0), checkpoint every ckpt_every.
-    Returns the last row logged ({} if none)."""
+def _loop(run: _Run, start: int, end: int, log: CsvLog, progress: bool) -> dict:
+    """Iterations start .. end (train.iterations, or an earlier stop) of the train.iterations schedule: log every
+    log_every (rank 0), checkpoint every ckpt_every. Returns the last row logged ({} if none)."""
     from tqdm import tqdm
 
     tc, last, t0 = run.cfg.train, {}, time.time()
-    total = tc.iterations
+    total = end
     run.net.train()
     with tqdm(total=total, initial=start, desc="train", disable=not progress or run.rank != 0,
               dynamic_ncols=True) as bar:
         for it, batch in zip(range(start, total), run.stream):
             batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
-            out, terms = _step(run, batch)
+            out, terms, shares = _step(run, batch, it)
             bar.update(1)
             done = it + 1
             # the first step is logged too: each term's starting magnitude shows the balance of the losses
-            if run.rank == 0 and (done % tc.log_every == 0 or done == total or done == start + 1):
-                last = _log_row(run, done, out, batch, terms, t0)
+            if run.rank == 0 and (shares or done % tc.log_every == 0 or done in (total, start + 1)):
+                last = _log_row(run, done, out, batch, terms, t0) | shares
                 log.write(last)
                 bar.set_postfix(loss=f"{last['total']:.3f}", rot=f"{last['rot_err_deg']:.1f}")
             if run.rank == 0 and done % tc.ckpt_every == 0 and done < total:
@@ -422,7 +445,8 @@ def loss_balance(csv_path) -> dict[str, tuple[float, float]]:
         return {}
     skip = {"iteration", "lr", "time_s", "total", "rot_err_deg"}
     return {k: (float(rows[0][k]), float(rows[-1][k])) for k in rows[0]
-            if k not in skip and rows[0][k] not in ("", None) and rows[-1][k] not in ("", None)}
+            if k not in skip and not k.startswith("gshare_")
+            and rows[0][k] not in ("", None) and rows[-1][k] not in ("", None)}
 
 
 def _have_module(name: str) -> bool:
@@ -434,10 +458,12 @@ def _have_module(name: str) -> bool:
         return False
 
 
-def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, progress: bool = True) -> dict:
+def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, progress: bool = True,
+          stop_at: int | None = None) -> dict:
     """Train on DATASET/<cfg.data.split>, or on a pack file's training windows (data_root a file: reflow6d.pack);
-    writes out_dir/{last.pt, log.csv, curves.png, config.yaml}. Returns {"iteration", "checkpoint", "last": last
-    logged row}."""
+    writes out_dir/{last.pt, log.csv, curves.png, config.yaml}. `stop_at`: stop after that iteration of the
+    train.iterations schedule (a later `resume` continues it, as if never stopped). Returns {"iteration",
+    "checkpoint", "last": last logged row}."""
     from .infer import checkpoint_objects
     from .pack import is_pack, read_pack
 
@@ -454,9 +480,10 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
     _wrap_distributed(run, world)
     if rank == 0:
         _write_run_config(out_dir, cfg)
+    end = cfg.train.iterations if stop_at is None else min(stop_at, cfg.train.iterations)
     with CsvLog(csv_path, append=resume) as log:
-        last = _loop(run, start, log, progress)
-    final = max(start, cfg.train.iterations)
+        last = _loop(run, start, end, log, progress)
+    final = max(start, end)
     if rank == 0:
         save_checkpoint(run.ckpt_path, run.model, cfg, run.obj_ids, final, run.optim, run.sched, run.objects,
                         run.stream)

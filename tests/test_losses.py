@@ -112,20 +112,29 @@ def test_point_matching_is_symmetry_aware():
     # any spin about the axis is within half a sampling step (2 pi / 315 rad) of a sampled symmetry
     for deg in (30.0, 77.7, 181.3):
         R_pred = torch.tensor(rotation_about([0, 0, 1], np.radians(deg)), dtype=torch.float32)[None]
-        assert float(_point_matching(R_pred, R_gt, idx, ctx_sym)) < 2e-4
+        assert float(_point_matching(R_pred, R_gt, idx, ctx_sym)) < 6e-4
         assert float(_point_matching(R_pred, R_gt, idx, ctx_plain)) > 0.005
     assert float(_point_matching(R_gt, R_gt, idx, ctx_plain)) == 0.0
 
 
-def test_point_matching_is_in_metres_as_pypmloss():
-    """mean |R_pred X - X| over points and coordinates, X in metres: a half turn about z moves (x, y) to
-    (-x, -y): per point (2|x| + 2|y| + 0) / 3."""
+def test_point_matching_equals_pypmloss():
+    """PyPMLoss (GDRNPP core/gdrn_modeling/losses/pm_loss.py, L1, rotation only) is 3 x the mean of |R_pred X -
+    R_gt X| over points and coordinates, X in metres. A half turn about z against the identity moves (x, y) to
+    (-x, -y): 3 x mean over points of (2|x| + 2|y| + 0) / 3 = mean(2|x| + 2|y|); and a quarter turn about x
+    against a quarter turn about y, written out per coordinate."""
     pts = np.random.default_rng(2).normal(size=(500, 3)) * 30       # mm
     ctx = PoseLossContext([_Model(pts, {"diameter": 100.0})], 0.01)
+    idx = torch.zeros(1, dtype=torch.long)
     R_pred = torch.tensor(rotation_about([0, 0, 1], np.pi), dtype=torch.float32)[None]
-    got = float(_point_matching(R_pred, torch.eye(3)[None], torch.zeros(1, dtype=torch.long), ctx))
-    expect = float(np.mean((2 * np.abs(pts[:, 0]) + 2 * np.abs(pts[:, 1])) / 3) / 1000.0)
+    got = float(_point_matching(R_pred, torch.eye(3)[None], idx, ctx))
+    expect = float(np.mean(2 * np.abs(pts[:, 0]) + 2 * np.abs(pts[:, 1])) / 1000.0)
     assert abs(got - expect) < 1e-6
+    Rx, Ry = rotation_about([1, 0, 0], np.pi / 2), rotation_about([0, 1, 0], np.pi / 2)
+    got = float(_point_matching(torch.tensor(Rx, dtype=torch.float32)[None],
+                                torch.tensor(Ry, dtype=torch.float32)[None], idx, ctx))
+    m = pts / 1000.0
+    expect = 3 * float(np.mean(np.abs(m @ Rx.T - m @ Ry.T)))
+    assert abs(got - expect) < 1e-6 and got > 0.01
 
 
 ABLATION_TERMS = {   # ReFlow6D's table 3: each switch removes its map and every loss that uses it

@@ -339,3 +339,76 @@ def test_model_config_keys():
             config_from_dict({"model": {"pnp_coord2d": bad}})
     with pytest.raises(InputError, match="model.class_aware"):
         config_from_dict({"model": {"class_aware": "auto"}})
+
+
+# ------------------------------------------------------------------------------------------------ Patch-PnP input
+def _maps(B=2, seed=3):
+    g = torch.Generator().manual_seed(seed)
+    return {"mask": torch.rand(B, 1, MAP, MAP, generator=g),
+            "flow": 40 * torch.randn(B, 2, MAP, MAP, generator=g),
+            "rho": torch.rand(B, 1, MAP, MAP, generator=g), "regions": torch.randn(B, 65, MAP, MAP, generator=g)}
+
+
+def test_tanh_flow_reaches_pnp_bounded_and_in_fractions_of_the_crop():
+    from reflow6d.model import PNP_FLOW_SCALE
+
+    out = _maps()
+    raw, tanh = _net(), _net(pnp_flow="tanh")
+    flow_at = [i for i, (n, _) in enumerate(raw.pnp_layout) if n == "flow"][0]
+    start = sum(c for _, c in raw.pnp_layout[:flow_at])
+    x_raw, x_tanh = raw.pnp_input(out)[:, start:start + 2], tanh.pnp_input(out)[:, start:start + 2]
+    assert torch.equal(x_raw, out["flow"]) and x_raw.abs().max() > 50
+    assert x_tanh.abs().max() <= 1.0
+    assert torch.allclose(x_tanh, torch.tanh(out["flow"] / (PNP_FLOW_SCALE * MAP)))
+    # the same flow in a crop mapped to twice the map size is twice the pixels: the same PnP input
+    big = ReFlow6D(_cfg(pnp_flow="tanh"), 2 * RES)
+    assert torch.allclose(big.pnp_input(dict(out, flow=2 * out["flow"]))[:, start:start + 2], x_tanh)
+
+
+def test_pnp_detach_stops_the_pose_gradient_at_the_maps():
+    img, _ = _inputs()
+    for detach in (False, True):
+        net = _net(pnp_detach=detach).train()
+        out = net(img)
+        (out["rot6d"].sum() + out["site"].sum()).backward()
+        head_grad = sum(float(p.grad.abs().sum()) for p in net.head.parameters() if p.grad is not None)
+        pnp_grad = sum(float(p.grad.abs().sum()) for p in net.pnp.parameters())
+        assert pnp_grad > 0
+        assert (head_grad == 0) == detach
+
+
+def test_gt_maps_replace_the_predicted_ones_in_the_pnp_input():
+    from reflow6d.model import gt_pnp_maps
+
+    net = _net()
+    g = torch.Generator().manual_seed(5)
+    batch = {"mask": (torch.rand(2, 1, MAP, MAP, generator=g) > 0.5).float(),
+             "flow": torch.randn(2, 2, MAP, MAP, generator=g), "rho": torch.rand(2, 1, MAP, MAP, generator=g),
+             "xyz": torch.rand(2, 3, MAP, MAP, generator=g),
+             "regions": torch.randint(0, 65, (2, MAP, MAP), generator=g)}
+    gt = gt_pnp_maps(batch, 64)
+    x = net.pnp_input(_maps(), maps=gt)
+    labels = batch["regions"]
+    onehot = x[:, :64]
+    assert torch.equal(onehot.sum(1), (labels > 0).float())            # background: no region
+    fg = labels > 0
+    assert torch.equal(onehot.argmax(1)[fg], labels[fg] - 1)
+    assert torch.equal(x[:, 64:66], batch["flow"]) and torch.equal(x[:, 66:67], batch["rho"])
+    assert torch.equal(x[:, 67:68], batch["mask"])
+
+
+def test_gdrn_pnp_init_is_gdrns():
+    net = _net(pnp_init="gdrn")
+    assert abs(float(net.pnp.convs[0].weight.std()) - 0.001) < 2e-4
+    assert abs(float(net.pnp.rot.weight.std()) - 0.01) < 2e-3
+    assert float(net.pnp.fc[1].bias.abs().max()) == 0.0
+    assert float(_net().pnp.convs[0].weight.std()) > 0.01    # torch's default (kaiming uniform)
+
+
+def test_checkpoints_from_before_pnp_flow_keep_raw_flow():
+    from reflow6d.config import config_from_checkpoint
+
+    old = {"model": {k: v for k, v in dataclasses.asdict(ModelConfig()).items() if k != "pnp_flow"}}
+    assert config_from_checkpoint(old, "old.pt").model.pnp_flow == "raw"
+    new = {"model": dict(dataclasses.asdict(ModelConfig()), pnp_flow="tanh")}
+    assert config_from_checkpoint(new, "new.pt").model.pnp_flow == "tanh"

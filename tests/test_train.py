@@ -294,11 +294,11 @@ def test_a_killed_and_resumed_run_equals_the_uninterrupted_one(tmp_path, monkeyp
 
     real_step, calls = tr._step, []
 
-    def dies_at_the_fifth_step(run, batch):
+    def dies_at_the_fifth_step(run, batch, iteration):
         calls.append(1)
         if len(calls) == 5:
             raise KeyboardInterrupt
-        return real_step(run, batch)
+        return real_step(run, batch, iteration)
 
     monkeypatch.setattr(tr, "_step", dies_at_the_fifth_step)
     with pytest.raises(KeyboardInterrupt):
@@ -313,6 +313,40 @@ def test_a_killed_and_resumed_run_equals_the_uninterrupted_one(tmp_path, monkeyp
     rows = [list(csv.DictReader(open(tmp_path / run / "log.csv"))) for run in ("whole", "killed")]
     assert [r["iteration"] for r in rows[1]] == [str(i) for i in range(1, 8)]
     assert [r["total"] for r in rows[0]] == [r["total"] for r in rows[1]]
+
+
+def test_stop_at_then_resume_equals_the_uninterrupted_run_and_logs_gradient_shares(tmp_path):
+    """--stop-at N ends at N of the same schedule; --resume continues it as if never stopped (weights and logged
+    losses bit for bit). Gradient shares are logged at the first iteration and every grad_share_every, sum to
+    1, and are 0 for the pose terms when Patch-PnP's input is detached (they reach the backbone only through
+    the maps); a GT warm start of Patch-PnP trains too."""
+    from bop_fixture import write_fixture
+
+    root = write_fixture(tmp_path / "ds", n_images=5)
+    sets = ["data.input_res=64", "model.head_channels=32", "train.log_every=1", "train.batch_size=2",
+            "data.n_model_points=100", "train.warmup_iters=2", "train.grad_share_every=3", "train.pnp_gt_iters=2"]
+    cfg = load_config(CONFIG, sets)
+    cfg.train.iterations, cfg.train.device = 6, "cpu"
+    train(root, ["1"], cfg, tmp_path / "whole", progress=False)
+    assert train(root, ["1"], cfg, tmp_path / "stopped", progress=False, stop_at=4)["iteration"] == 4
+    assert torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)["iteration"] == 4
+    train(root, ["1"], cfg, tmp_path / "stopped", resume=True, progress=False)
+    whole = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)
+    assert all(torch.equal(whole["state_dict"][k], resumed["state_dict"][k]) for k in whole["state_dict"])
+    rows = [list(csv.DictReader(open(tmp_path / run / "log.csv"))) for run in ("whole", "stopped")]
+    assert [r["total"] for r in rows[0]] == [r["total"] for r in rows[1]]
+    shares = {int(r["iteration"]): {k: float(v) for k, v in r.items() if k.startswith("gshare_") and v}
+              for r in rows[0]}
+    assert sorted(i for i, s in shares.items() if s) == [1, 3, 6]
+    assert {"gshare_rot", "gshare_flow", "gshare_mask"} <= set(shares[1])
+    assert all(abs(sum(s.values()) - 1) < 1e-6 for s in shares.values() if s)
+    detached = load_config(CONFIG, sets + ["model.pnp_detach=true", "train.pnp_gt_iters=0"])
+    detached.train.iterations, detached.train.device = 1, "cpu"
+    train(root, ["1"], detached, tmp_path / "detached", progress=False)
+    row = next(csv.DictReader(open(tmp_path / "detached" / "log.csv")))
+    assert float(row["gshare_rot"]) == float(row["gshare_centroid"]) == float(row["gshare_z"]) == 0.0
+    assert float(row["gshare_flow"]) > 0
 
 
 def test_resume_refuses_a_checkpoint_trained_with_another_config(tmp_path):
