@@ -92,6 +92,31 @@ def test_dataset_targets_are_consistent(fixture_root):
     assert ins.obj_id == 2
 
 
+def test_pose_targets_match_the_maps_on_jittered_crops(fixture_root):
+    """Dynamic Zoom-In moves and scales every training crop: on jittered crops the SITE target still decodes to
+    the GT translation, and every xyz pixel of the map, posed by the R and t targets, projects onto the image pixel
+    the crop took it from (within one map pixel: maps are sampled nearest)."""
+    cfg = D.DataConfig(input_res=64, augment=True, color_jitter=0.0, bg_replace=0.0, dzi_scale=0.25, dzi_shift=0.25)
+    ds = D.BOPMatteDataset(fixture_root, [1, 2], cfg)
+    n, sides = 16, set()
+    for i in range(len(ds)):
+        s = ds[i]
+        side, center = float(s["side"]), s["center"].double()
+        sides.add(round(side, 3))
+        t = geometry.site_decode(s["site"].double(), s["K"].double(), center, s["box_wh"].double(), side, n)
+        assert torch.allclose(t * D.T_UNIT, s["t"].double(), rtol=1e-5)
+        model = ds.models[ds.instances[i].obj_id]
+        has = s["xyz_valid"][0].numpy() > 0
+        xyz = s["xyz"].numpy().transpose(1, 2, 0)[has] * model.xyz_size + model.xyz_min
+        iv, iu = np.nonzero(has)
+        M = D.crop_matrix(center.numpy(), side, n)
+        A, b = M[:, :2], M[:, 2]
+        image_px = (np.stack([iu, iv], -1) - b) @ np.linalg.inv(A).T      # map pixel centre -> image pixel
+        p = geometry.project(s["K"].double().numpy(), xyz @ s["R"].double().numpy().T + s["t"].double().numpy())
+        assert has.sum() > 10 and np.abs(p - image_px).max() < side / n
+    assert len(sides) == len(ds)        # the crops were jittered
+
+
 def test_augmented_sample_changes_background_but_not_targets(fixture_root):
     torch.manual_seed(0)
     cfg = D.DataConfig(input_res=64, augment=True, bg_replace=1.0, color_jitter=0.0, dzi_scale=0, dzi_shift=0)

@@ -46,6 +46,22 @@ def test_allo_is_identity_on_axis_and_a_y_rotation_off_axis():
     assert np.allclose(expect @ [0, 0, 1], np.array([x, 0, z]) / 500.0)
 
 
+def test_allocentric_rotation_is_the_pose_seen_by_a_camera_turned_toward_the_object():
+    """The allocentric rotation is the object's rotation in a virtual camera turned (by Rv) to look straight at
+    it: Rv^T (R_ego X + t) = R_allo X + (0, 0, |t|) for every model point X. The opposite convention
+    (R_allo = Rv R_ego) fails it off the axis."""
+    rng = np.random.default_rng(7)
+    X = rng.normal(size=(50, 3)) * 40
+    for R_ego in _rots(5, seed=4):
+        t = np.array([rng.uniform(-300, 300), rng.uniform(-200, 200), rng.uniform(400, 900)])
+        Rv = g.allo_to_ego(np.eye(3), t)
+        R_allo = g.ego_to_allo(R_ego, t)
+        seen = (X @ R_ego.T + t) @ Rv
+        assert np.abs(seen - (X @ R_allo.T + [0, 0, np.linalg.norm(t)])).max() < 1e-9
+        wrong = X @ (Rv @ R_ego).T + [0, 0, np.linalg.norm(t)]
+        assert np.abs(seen - wrong).max() > 1.0
+
+
 def test_site_round_trip_and_centre_case():
     rng = np.random.default_rng(3)
     n = 50
