@@ -20,19 +20,17 @@ import dataclasses
 import json
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 
-import click
 import numpy as np
 
 from . import bop
 from .config import RenderConfig, SceneConfig
-from .devices import DEVICE_CHOICES, DEVICE_HELP, choose_device
+from .devices import choose_device
 from .errors import InputError
 from .models import check_watertight, closed_surface, open_edge_count
-from .recipe import RHO_ESTIMATORS, MatteRecipe
+from .recipe import MatteRecipe
 from .render import DEFAULT_WORKERS
 
 RECORDS = ".annotate"                      # per-image records, inside each scene folder
@@ -543,75 +541,3 @@ def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, 
     rows = [r for r in rows if (r["split"], r["scene_id"], r["im_id"], r["gt_index"]) in mine]
     return {"rendered": sum(len(u.instances) for u in todo), "seconds": seconds, "rows": rows, "report": report,
             "repaired": {m.obj_id: m.repair for m in models.values() if m.repair}, "device": device}
-
-
-@click.command("annotate")
-@click.argument("dataset", type=click.Path(file_okay=False))
-@click.option("--split", required=True, help="Split folder to annotate (train, test, ...).")
-@click.option("--models-dir", type=click.Path(file_okay=False), default=None,
-              help="Folder of obj_XXXXXX.ply models in mm [default: DATASET/models, else DATASET/models_eval].")
-@click.option("--obj", "obj_ids", type=int, multiple=True, help="Only instances of this obj_id (repeatable).")
-@click.option("--min-visib", type=click.FloatRange(0.0, 1.0), default=None,
-              help="Only instances with scene_gt_info visib_fract >= this [default: all].")
-@click.option("--screen-offset-mm", type=click.FloatRange(min=0.0, min_open=True), default=None,
-              help=f"Screen this far behind the object's bounding sphere [default: {Options.screen_offset_mm:g}].")
-@click.option("--screen-depth-mm", type=click.FloatRange(min=0.0, min_open=True), default=None,
-              help="Fixed screen depth (camera z, mm) instead; must be behind every object.")
-@click.option("--ior", type=click.FloatRange(min=1.0), default=None,
-              help=f"Index of refraction [default: models/objects.yaml's, else {RenderConfig.ior:g}].")
-@click.option("--rho-samples", type=click.IntRange(min=1), default=MatteRecipe.rho_samples, show_default=True,
-              help="Cycles samples per pixel of rho.")
-@click.option("--rho-noise-threshold", type=click.FloatRange(0.0, 1.0), default=MatteRecipe.rho_noise_threshold,
-              show_default=True, help="Cycles adaptive sampling of rho (0: --rho-samples in every pixel).")
-@click.option("--rho-estimator", type=click.Choice(RHO_ESTIMATORS), default=MatteRecipe.rho_estimator,
-              show_default=True, help="split: exact principal path + sampled reflections; glass: all sampled.")
-@click.option("--stack-frames/--no-stack-frames", default=MatteRecipe.stack_frames, show_default=True,
-              help="Code, white and black frames in one render (else one render each).")
-@click.option("--code-subpixel", type=click.IntRange(1, 16), default=MatteRecipe.code_subpixel, show_default=True,
-              help="Code-space texels per pixel.")
-@click.option("--code-margin", type=click.IntRange(min=0), default=MatteRecipe.code_margin, show_default=True,
-              help="Pixels the Gray-code screen reaches beyond each image border.")
-@click.option("--crease-deg", type=click.FloatRange(0.0, 180.0), default=Options.crease_deg, show_default=True,
-              help="Shading normals: edges bent more than this are sharp (180: keep every file normal).")
-@click.option("--workers", type=click.IntRange(min=1), default=DEFAULT_WORKERS, show_default=True,
-              help="Blender processes run at once, each with every CPU thread: one renders while another's "
-                   "views are written.")
-@click.option("--shard", default="0/1", show_default=True, help="K/N: annotate every N-th image starting at K.")
-@click.option("--resume", is_flag=True, help="Keep finished instances; annotate only the missing ones.")
-@click.option("--chunk", type=click.IntRange(min=1), default=None, help="Images per Blender process.")
-@click.option("--repair", is_flag=True, help="Close small holes of open meshes (a repaired copy is rendered).")
-@click.option("--min-iou", type=click.FloatRange(0.0, 1.0), default=None,
-              help="Exit 1 when an instance's silhouette IoU with mask/ is below this (after writing everything).")
-@click.option("--report", type=click.Path(dir_okay=False), default=None, help=f"[default: DATASET/{REPORT}]")
-@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True, help=DEVICE_HELP)
-def annotate_cmd(dataset, split, models_dir, obj_ids, min_visib, screen_offset_mm, screen_depth_mm, ior,
-                 rho_samples, rho_noise_threshold, rho_estimator, stack_frames, code_subpixel, code_margin,
-                 crease_deg, workers, shard, resume, chunk, repair, min_iou, report, device):
-    """Refractive mattes (flow, rho, xyz, mask_matte) for the GT poses of an existing BOP dataset."""
-    from .dataset import parse_shard
-
-    if screen_offset_mm is not None and screen_depth_mm is not None:
-        raise click.UsageError("give --screen-offset-mm or --screen-depth-mm, not both")
-    opts = Options(screen_offset_mm=Options.screen_offset_mm if screen_offset_mm is None else screen_offset_mm,
-                   screen_depth_mm=screen_depth_mm, ior=ior, crease_deg=crease_deg, models_dir=models_dir,
-                   repair=repair, recipe=MatteRecipe(rho_samples, rho_noise_threshold, stack_frames, rho_estimator,
-                                                     code_subpixel, code_margin))
-    res = annotate_dataset(dataset, split, opts, obj_ids, min_visib, workers, parse_shard(shard), resume, chunk,
-                           report, device=device)
-    echo_result(dataset, split, res)
-    low = [r for r in res["rows"] if min_iou is not None and r.get("iou") is not None and r["iou"] < min_iou]
-    if low:
-        click.echo(f"annotate: {len(low)} of {len(res['rows'])} instances have a silhouette IoU below --min-iou "
-                   f"{min_iou:g} (worst: {min(low, key=lambda r: r['iou'])['instance']})", err=True)
-        sys.exit(1)
-
-
-def echo_result(dataset, split: str, res: dict) -> None:
-    n = res["rendered"]
-    per = f" ({res['seconds'] / n:.2f} s/instance)" if n else ""
-    for oid, rep in res["repaired"].items():
-        click.echo(f"repaired obj_id {oid}: closed {rep['open_edges']} open edges with {rep['faces_added']} faces "
-                   "(rendered from a copy; the dataset's model is unchanged)")
-    click.echo(summary_table(summarize(res["rows"])))
-    click.echo(f"annotated {n} instances in {res['seconds']:.1f} s{per}; wrote flow/, rho/, xyz/, mask_matte/ and "
-               f"scene_rfa.json in {Path(dataset) / split}/*/ and the report {res['report']}")

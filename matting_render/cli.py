@@ -1,5 +1,5 @@
-"""`matting-render` command line. Each subcommand lives beside the stage it drives and is imported lazily,
-so `--help` is instant and one stage's heavy imports (bpy, mitsuba) never slow another."""
+"""`matting-render` command line: the group; the subcommands live in commands.py, imported when one is run or
+listed. Heavy imports (bpy, mitsuba) stay inside the stage functions, so `--help` is quick."""
 from __future__ import annotations
 
 import importlib
@@ -11,14 +11,14 @@ from .errors import InputError
 
 # name -> "module:click_command" ; order is the data flow.
 COMMANDS = {
-    "patterns": "matting_render.graycode:patterns_cmd",
-    "render": "matting_render.dataset:render_cmd",
-    "annotate": "matting_render.annotate:annotate_cmd",
-    "decode-graycode": "matting_render.decode:decode_cmd",
-    "crosscheck": "matting_render.crosscheck:crosscheck_cmd",
-    "composite": "matting_render.composite:composite_cmd",
-    "validate": "matting_render.composite:validate_cmd",
-    "viz": "matting_render.viz:viz_cmd",
+    "patterns": "matting_render.commands:patterns_cmd",
+    "render": "matting_render.commands:render_cmd",
+    "annotate": "matting_render.commands:annotate_cmd",
+    "decode-graycode": "matting_render.commands:decode_cmd",
+    "crosscheck": "matting_render.commands:crosscheck_cmd",
+    "composite": "matting_render.commands:composite_cmd",
+    "validate": "matting_render.commands:validate_cmd",
+    "viz": "matting_render.commands:viz_cmd",
 }
 
 

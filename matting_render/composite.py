@@ -11,7 +11,6 @@ import contextlib
 import shutil
 from pathlib import Path
 
-import click
 import numpy as np
 
 from .errors import InputError
@@ -80,27 +79,6 @@ def load_background(path, width: int, height: int) -> np.ndarray:
     if img.shape[:2] != (height, width):
         img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(img, dtype=np.float32)
-
-
-@click.command("composite")
-@click.argument("dataset", type=click.Path(file_okay=False))
-@click.option("--background", required=True, type=click.Path(dir_okay=False), help="Background image (resized).")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder for the composites.")
-def composite_cmd(dataset, background, out):
-    """Composite every instance's matte over a new background (TOM-Net: C = (1-m)B + m rho B(p + flow))."""
-    from tqdm import tqdm
-
-    from . import bop
-    from .io import write_png
-
-    insts = dataset_instances(dataset)
-    B = load_background(background, insts[0].width, insts[0].height)
-    out = Path(out)
-    for inst in tqdm(insts, desc="composite", unit="inst"):
-        m = bop.read_matte(inst)
-        C = composite(B, m.flow, m.rho, m.mask)
-        write_png(out / f"{inst.name.replace('/', '_')}.png", (np.clip(C, 0, 1) * 255 + 0.5).astype(np.uint8))
-    click.echo(f"composited {len(insts)} instances over {background}; wrote {out}")
 
 
 def combined_rgb(path) -> np.ndarray:
@@ -177,28 +155,3 @@ def validate(dataset, background, max_instances: int | None = None, rho_samples:
         shutil.rmtree(tmp, ignore_errors=True)
         with contextlib.suppress(OSError):
             tmp.parent.rmdir()   # .work, when nothing else is in it
-
-
-@click.command("validate")
-@click.argument("dataset", type=click.Path(file_okay=False))
-@click.option("--background", required=True, type=click.Path(dir_okay=False), help="Background image (resized).")
-@click.option("--max-instances", type=click.IntRange(min=1), default=None, help="Check only the first N instances.")
-@click.option("--rho-samples", type=click.IntRange(min=1), default=128, show_default=True,
-              help="Cycles samples of the reference render (its noise bounds the PSNR).")
-@click.option("--report", type=click.Path(dir_okay=False), default=None,
-              help="JSON report (default: DATASET/validate.json).")
-def validate_cmd(dataset, background, max_instances, rho_samples, report):
-    """Render each object over BACKGROUND in Blender; compare with the dataset matte's composite (PSNR, SSIM)."""
-    from .io import write_json
-
-    rows = validate(dataset, background, max_instances, rho_samples)
-    for r in rows:
-        click.echo(f"{r['split']} im {r['im_id']} inst {r['k']} obj {r['obj_id']}: PSNR {r['psnr_box']:.2f} dB "
-                   f"(mask {r['psnr_mask']:.2f}), SSIM {r['ssim_box']:.4f}")
-    mean_psnr = float(np.mean([r["psnr_box"] for r in rows]))
-    mean_ssim = float(np.mean([r["ssim_box"] for r in rows]))
-    report = Path(report) if report else Path(dataset) / "validate.json"
-    write_json(report, {"background": str(background), "mean_psnr_box": mean_psnr, "mean_ssim_box": mean_ssim,
-                        "instances": rows})
-    click.echo(f"mean over {len(rows)} instances: PSNR {mean_psnr:.2f} dB, SSIM {mean_ssim:.4f} inside the "
-               f"object boxes; wrote {report}")

@@ -6,7 +6,7 @@ Data flow, one instance at a time:
   -> `compare_instance` (metrics + error maps: bop.read_matte's matte against Mitsuba's; rho judged against its
   sample noise, `rho_noise_sigma` + `RhoSums`) -> `heatmap_image` -> `threshold_failures`; all instances pooled by
   `PooledCounts` -> `pooled_metrics`.
-`crosscheck_dataset` runs it over a dataset and returns the report dict; `crosscheck_cmd` is the
+`crosscheck_dataset` runs it over a dataset and returns the report dict; `commands.crosscheck_cmd` is the
 `matting-render crosscheck` command around it (arguments, table, JSON, exit code). Variant choice:
 mitsuba_setup.py; the Mitsuba scenes and renders: mitsuba_render.py. See docs/CROSSCHECK.md.
 """
@@ -18,15 +18,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import click
 import numpy as np
 
 from . import bop
 from .decode import Matte
-from .devices import DEVICE_CHOICES
 from .errors import InputError
 from .mitsuba_render import render_rho, trace_refraction
-from .mitsuba_setup import AUTO_VARIANTS, libllvm_in_use, select_variant
+from .mitsuba_setup import libllvm_in_use, select_variant
 from .normals import CREASE_DEG
 
 # rho is judged by its bias and by an MAE against the sample noise of both renders (docs/CROSSCHECK.md, "rho");
@@ -368,7 +366,7 @@ def _require_rho_samples(scenes: list[InstanceScene]) -> None:
 def crosscheck_dataset(dataset, heatmap_dir, split: str | None = None, views: int | None = None,
                        thresholds: dict | None = None, scope: str = "instance", rho_spp: int = 1024,
                        max_depth: int = 16, tir: str = "stop", variant: str = "auto", seed: int = 0,
-                       log: Callable[[str], None] | None = click.echo, progress: bool = True,
+                       log: Callable[[str], None] | None = print, progress: bool = True,
                        rho_samples: int | None = None, device: str = "auto") -> dict:
     """Cross-check every instance of `dataset` (or of one split; the first `views` images of each split): the
     report dict the command writes as JSON (format crosscheck/2), with per-instance rows and the pooled numbers.
@@ -433,73 +431,3 @@ def report_table(rep: dict) -> str:
                         for r in rep["instances"]]
     lines.append(_row("overall", overall, "FAIL: " + "; ".join(overall["failures"]) if overall["failures"] else "ok"))
     return "\n".join(lines)
-
-
-@click.command("crosscheck")
-@click.argument("dataset", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--split", default=None, help="Only this split (default: every split with scene_rfa.json).")
-@click.option("--views", type=int, default=None, help="Only the first N images of each split.")
-@click.option("--report", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="JSON report path [default: DATASET/crosscheck.json]; heatmaps go beside it in "
-                   "<report stem>_heatmaps/.")
-@click.option("--max-median-epe", type=float, default=DEFAULT_THRESHOLDS["max_median_epe"], show_default=True,
-              help="Fail when an instance's (or the pooled) median flow EPE in px is above this.")
-@click.option("--max-p95-epe", type=float, default=DEFAULT_THRESHOLDS["max_p95_epe"], show_default=True,
-              help="Fail when the 95th percentile flow EPE in px is above this.")
-@click.option("--min-mask-iou", type=float, default=DEFAULT_THRESHOLDS["min_mask_iou"], show_default=True,
-              help="Fail when the mask IoU is below this.")
-@click.option("--max-rho-bias", type=float, default=DEFAULT_THRESHOLDS["max_rho_bias"], show_default=True,
-              help="Fail when |mean(rho_dataset - rho_mitsuba)| is above this (+ 3x its own sample noise).")
-@click.option("--rho-mae-margin", type=float, default=DEFAULT_THRESHOLDS["rho_mae_margin"], show_default=True,
-              help="Fail when the rho MAE (inliers) is above the MAE of sample noise alone x (1 + this) + "
-                   "--rho-mae-tolerance.")
-@click.option("--rho-mae-tolerance", type=float, default=DEFAULT_THRESHOLDS["rho_mae_tolerance"],
-              show_default=True, help="Absolute slack of the rho MAE check.")
-@click.option("--max-rho-outliers", type=float, default=DEFAULT_THRESHOLDS["max_rho_outliers"], show_default=True,
-              help=f"Fail when more than this fraction of the pixels differ by over {RHO_OUTLIER_Z:g} sigma of noise.")
-@click.option("--max-rho-mae", type=float, default=None,
-              help="Optional absolute cap on the rho MAE over all pixels (sample noise included) [default: off].")
-@click.option("--dataset-rho-samples", type=click.IntRange(min=1), default=None,
-              help="Samples per pixel of the dataset's rho [default: scene_rfa.json renderer.rho_samples].")
-@click.option("--scope", type=click.Choice(["instance", "overall"]), default="instance", show_default=True,
-              help="Apply the thresholds to every instance and the pooled numbers, or to the pooled ones only.")
-@click.option("--rho-spp", type=int, default=1024, show_default=True,
-              help="Mitsuba samples per pixel for rho; 0 skips rho.")
-@click.option("--max-depth", type=int, default=16, show_default=True, help="Bounces of the refraction trace.")
-@click.option("--tir", type=click.Choice(["stop", "reflect"]), default="stop", show_default=True,
-              help="Total internal reflection in the trace: end the ray (invalid), as Cycles' Refraction BSDF "
-                   "does in the dataset's code renders, or reflect it.")
-@click.option("--variant", type=click.Choice(("auto",) + AUTO_VARIANTS), default="auto", show_default=True,
-              help="Mitsuba variant; auto = cuda_ad_rgb when CUDA is present, else llvm_ad_rgb when a libLLVM >= 16 "
-                   "is found, else scalar_rgb.")
-@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True,
-              help="Where Mitsuba runs: cpu (llvm_ad_rgb or scalar_rgb), cuda or optix (cuda_ad_rgb, which traces "
-                   "with OptiX), auto (the GPU when present).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the rho sampler.")
-def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, min_mask_iou, max_rho_bias,
-                   rho_mae_margin, rho_mae_tolerance, max_rho_outliers, max_rho_mae, dataset_rho_samples, scope,
-                   rho_spp, max_depth, tir, variant, device, seed):
-    """Rebuild every instance of DATASET in Mitsuba 3 and compare its flow, mask and rho with the dataset's.
-
-    Reads only the dataset (camera.json, models, scene_gt, scene_camera, scene_rfa, flow/rho/mask). Prints a
-    table, writes a JSON report and per-instance error heatmaps, and exits 1 when a threshold is passed.
-    """
-    from . import io
-
-    report = report or Path(dataset) / "crosscheck.json"
-    heat_dir = report.parent / f"{report.stem}_heatmaps"
-    thresholds = {"max_median_epe": max_median_epe, "max_p95_epe": max_p95_epe, "min_mask_iou": min_mask_iou,
-                  "max_rho_bias": max_rho_bias, "rho_mae_margin": rho_mae_margin,
-                  "rho_mae_tolerance": rho_mae_tolerance, "max_rho_outliers": max_rho_outliers,
-                  "max_rho_mae": max_rho_mae}
-    rep = crosscheck_dataset(dataset, heat_dir, split, views, thresholds, scope=scope, rho_spp=rho_spp,
-                             max_depth=max_depth, tir=tir, variant=variant, seed=seed, rho_samples=dataset_rho_samples,
-                             device=device)
-    click.echo(report_table(rep))
-    io.write_json(report, rep)
-    click.echo(f"crosscheck: wrote {report} and {len(rep['instances'])} heatmaps in {heat_dir}")
-    if not rep["passed"]:
-        click.echo("crosscheck: FAILED (thresholds: " + ", ".join(f"{k}={v}" for k, v in rep["thresholds"].items())
-                   + ")", err=True)
-        sys.exit(1)
-    click.echo("crosscheck: passed")

@@ -1,4 +1,4 @@
-"""BOP dataset writer and the `render` command: scenes -> Blender renders + mattes -> BOP folders and JSONs.
+"""BOP dataset writer behind the `render` command: scenes -> Blender renders + mattes -> BOP folders and JSONs.
 
 Work unit: one image of a split. Its scene comes from `scene.sample_scene(cfg, .., split seed, im_id)`, so any
 process can render any image and get the same result (shards, workers and resumed runs agree). Images are
@@ -17,16 +17,16 @@ import json
 import math
 import os
 import shutil
+import sys
 import threading
 import time
 from pathlib import Path
 
-import click
 import numpy as np
 
 from . import bop
-from .config import DatasetConfig, load_config
-from .devices import DEVICE_CHOICES, DEVICE_HELP, choose_device
+from .config import DatasetConfig
+from .devices import choose_device
 from .errors import InputError
 from .render import DEFAULT_WORKERS
 
@@ -317,8 +317,8 @@ def scene_json_lock(out):
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
         except OSError as e:   # NFS / Lustre may refuse flock on a directory: rebuild unlocked
-            click.echo(f"warning: {out}: cannot lock the folder ({e.strerror}); if shards finished together, "
-                       "rerun one with --resume to rebuild the scene JSONs", err=True)
+            print(f"warning: {out}: cannot lock the folder ({e.strerror}); if shards finished together, "
+                  "rerun one with --resume to rebuild the scene JSONs", file=sys.stderr)
         yield
     finally:
         os.close(fd)   # releases the lock
@@ -524,44 +524,3 @@ def run_chunks(work, chunks: list[list], workers: int, desc: str, unit: str, pro
         finally:
             bar.close()
     return time.perf_counter() - t0
-
-
-def parse_shard(value: str) -> tuple[int, int]:
-    try:
-        k, n = (int(x) for x in value.split("/"))
-    except ValueError:
-        raise click.BadParameter("expected K/N, e.g. 0/4") from None
-    if not (n >= 1 and 0 <= k < n):
-        raise click.BadParameter("need 0 <= K < N")
-    return k, n
-
-
-@click.command("render")
-@click.option("--config", "config", required=True, type=click.Path(dir_okay=False),
-              help="Dataset config (configs/tod.yaml, configs/trans32k6d.yaml, configs/demo.yaml).")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset folder (BOP layout).")
-@click.option("--views", type=click.IntRange(min=0), default=None, help="Images per split (overrides the config).")
-@click.option("--workers", type=click.IntRange(min=1), default=DEFAULT_WORKERS, show_default=True,
-              help="Blender processes run at once, each with every CPU thread: one renders while another's "
-                   "views are written.")
-@click.option("--shard", default="0/1", show_default=True,
-              help="K/N: render every N-th image starting at K (0 <= K < N), for N jobs writing one dataset.")
-@click.option("--resume", is_flag=True, help="Keep finished images; render only the missing ones.")
-@click.option("--models-dir", type=click.Path(file_okay=False), default=None,
-              help="Folder of CAD models (replaces the config's models_dir).")
-@click.option("--chunk", type=click.IntRange(min=1), default=None,
-              help="Images per Blender process (default: up to 16, so every worker gets work; a kill loses at "
-                   "most one chunk).")
-@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True, help=DEVICE_HELP)
-def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, device):
-    """Render a BOP dataset of glass objects: RGB, depth, masks, xyz and the refractive matte (flow, rho)."""
-    cfg = load_config(config, models_dir=models_dir)
-    if views is not None:
-        cfg = cfg.with_views(views)
-    res = render_dataset(cfg, out, workers=workers, shard=parse_shard(shard), resume=resume,
-                         chunk=chunk, device=device)
-    n = res["rendered"]
-    per = res["seconds"] / n if n else 0.0
-    imgs = ", ".join(f"{k}: {v}" for k, v in res["images"].items())
-    click.echo(f"rendered {n} images in {res['seconds']:.1f} s ({per:.2f} s/image); dataset holds {imgs}; "
-               f"wrote {out}")

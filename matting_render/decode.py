@@ -14,7 +14,6 @@ import functools
 from dataclasses import dataclass
 from pathlib import Path
 
-import click
 import numpy as np
 
 from .errors import InputError
@@ -575,32 +574,3 @@ def write_matte(out, matte: Matte, previews: bool = True) -> list[Path]:
         write_png(out / "mask.png", matte.mask.astype(np.uint8) * 255)
         paths += [out / "flow.png", out / "rho.png", out / "mask.png"]
     return paths
-
-
-@click.command("decode-graycode")
-@click.argument("frames_dir", type=click.Path(file_okay=False))
-@click.option("--out", "out", type=click.Path(file_okay=False), default=None,
-              help="Output folder (default: FRAMES_DIR/decoded).")
-@click.option("--reference", type=click.Path(file_okay=False), default=None,
-              help="Photos: the same patterns captured without the object (same camera and monitor, undistorted). "
-                   "Maps screen texels to image pixels, gives the mask and rho (white over the reference's white).")
-@click.option("--min-contrast", type=float, default=DecodeOptions.min_contrast, show_default=True,
-              help="A bit is trusted when |P - inverse| >= this fraction of (white - black).")
-@click.option("--min-signal", type=float, default=DecodeOptions.min_signal, show_default=True,
-              help="Pixels whose white - black is below this (unit scale) see no screen: invalid.")
-def decode_cmd(frames_dir, out, reference, min_contrast, min_signal):
-    """Decode a Gray-code frame folder (manifest.json + EXR/PNG/JPG frames) into flow.exr, rho.exr, mask.exr."""
-    import time
-
-    t0 = time.perf_counter()
-    matte = decode_folder(frames_dir, DecodeOptions(min_contrast, min_signal), reference=reference)
-    dt = time.perf_counter() - t0
-    out = Path(out) if out else Path(frames_dir) / "decoded"
-    write_matte(out, matte)
-    m = matte.mask
-    ref = ""
-    if matte.screen is not None:
-        ref = (f" (screen map from {reference}: rms {matte.screen.rms_px:.2f} px, "
-               f"{100 * matte.screen.inlier_fraction:.0f} % inliers)")
-    click.echo(f"decoded in {dt:.2f} s{ref}: mask {int(m.sum())} px, valid {int((matte.valid & m).sum())} px "
-               f"inside; wrote flow.exr, rho.exr, mask.exr and previews to {out}")

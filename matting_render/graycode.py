@@ -9,7 +9,6 @@ import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import click
 import numpy as np
 
 Pattern = tuple[str, int, int]  # (axis "x" | "y", bit (0 = least significant), inverse 0 | 1)
@@ -156,20 +155,3 @@ def write_pattern_set(out: Path, cs: CodeSpace, packed: bool) -> dict:
     write_png(out / "black.png", np.zeros((cs.rows, cs.cols, 3), np.uint16))
     write_json(out / "manifest.json", man)
     return man
-
-
-@click.command("patterns")
-@click.option("--width", type=int, required=True, help="Screen width in pixels (the view the code must cover).")
-@click.option("--height", type=int, required=True, help="Screen height in pixels.")
-@click.option("--out", "out", type=click.Path(file_okay=False), required=True, help="Output folder.")
-@click.option("--subpixel", type=int, default=1, show_default=True,
-              help="Texels per pixel along each axis (renders use 4; a real monitor 1).")
-@click.option("--margin", type=int, default=0, show_default=True, help="Pixels of code beyond each border.")
-@click.option("--packed/--no-packed", default=False, show_default=True,
-              help="Three patterns per frame in R, G, B (clear glass does not mix channels).")
-def patterns_cmd(width, height, out, subpixel, margin, packed):
-    """Write Gray-code patterns (each with its inverse), white and black frames as 16-bit PNGs + manifest.json."""
-    cs = CodeSpace(width, height, subpixel, margin)
-    man = write_pattern_set(Path(out), cs, packed)
-    click.echo(f"{len(man['frames'])} pattern frames + white + black ({cs.bits_x} + {cs.bits_y} bits, "
-               f"{cs.cols}x{cs.rows} px) written to {out}")

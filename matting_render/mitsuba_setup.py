@@ -10,8 +10,7 @@ from __future__ import annotations
 import glob
 import os
 import re
-
-import click
+import sys
 
 from .devices import nvidia_driver_present
 from .errors import InputError
@@ -66,7 +65,7 @@ def select_variant(variant: str = "auto", device: str = "auto") -> str:
         why = _try_cuda(mi)
         if why is None:
             return CUDA_VARIANT
-        click.echo(f"crosscheck: {CUDA_VARIANT} unavailable ({why})", err=True)
+        print(f"crosscheck: {CUDA_VARIANT} unavailable ({why})", file=sys.stderr)
     if device not in ("auto", "cpu"):
         raise InputError("--device", f"{device}: Mitsuba's {CUDA_VARIANT} cannot run here (no NVIDIA GPU and "
                                      "driver, or the variant does not load); use --device cpu or auto")
@@ -75,7 +74,7 @@ def select_variant(variant: str = "auto", device: str = "auto") -> str:
             mi.set_variant("llvm_ad_rgb")
             return "llvm_ad_rgb"
         except Exception as e:  # noqa: BLE001 -- library present but not loadable by drjit (any error type)
-            click.echo(f"crosscheck: llvm_ad_rgb unavailable with {lib} ({e}); using scalar_rgb", err=True)
+            print(f"crosscheck: llvm_ad_rgb unavailable with {lib} ({e}); using scalar_rgb", file=sys.stderr)
     mi.set_variant("scalar_rgb")
     return "scalar_rgb"
 

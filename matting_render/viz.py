@@ -1,9 +1,6 @@
 """Contact sheets of a rendered dataset: one row per instance (RGB crop, flow wheel, rho, masks, xyz)."""
 from __future__ import annotations
 
-from pathlib import Path
-
-import click
 import numpy as np
 
 from .errors import InputError
@@ -72,20 +69,3 @@ def contact_sheet(dataset, max_instances: int = 24, size: int = 128) -> np.ndarr
         rows.append(np.concatenate(sum(([p, gap] for p in panels), [])[:-1], axis=1))
     gap = np.full((4, rows[0].shape[1], 3), 255, np.uint8)
     return np.concatenate(sum(([r, gap] for r in rows), [])[:-1], axis=0)
-
-
-@click.command("viz")
-@click.argument("dataset", type=click.Path(file_okay=False))
-@click.option("--out", "out", type=click.Path(dir_okay=False), default=None,
-              help="Sheet PNG (default: DATASET/contact_sheet.png).")
-@click.option("--max-instances", type=click.IntRange(min=1), default=24, show_default=True,
-              help="Rows (instances) on the sheet.")
-def viz_cmd(dataset, out, max_instances):
-    """Contact sheet per instance: RGB crop, flow colour wheel, rho, amodal and visible masks, xyz."""
-    from .io import write_png
-
-    sheet = contact_sheet(dataset, max_instances)
-    out = Path(out) if out else Path(dataset) / "contact_sheet.png"
-    write_png(out, sheet)
-    rows = (sheet.shape[0] + 4) // (128 + 4)
-    click.echo(f"{rows} instance rows (columns: {', '.join(PANELS)}); wrote {out}")

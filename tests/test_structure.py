@@ -1,4 +1,5 @@
-"""Habits that keep the structure: short library functions, one BOP reader, no heavy imports at module top."""
+"""Habits that keep the structure: short library functions, one BOP reader, no heavy imports at module top, click
+only in the command modules."""
 import ast
 import re
 import subprocess
@@ -8,8 +9,12 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-LIBRARY = sorted(p for pkg in ("matting_render", "reflow6d", "blender_scripts") for p in (REPO / pkg).glob("*.py"))
+PACKAGES = ("matting_render", "reflow6d", "blender_scripts")
+LIBRARY = sorted(p for pkg in PACKAGES for p in (REPO / pkg).rglob("*.py"))
 MAX_FUNCTION_LINES = 80
+# reflow6d's part of issue 26 (points 4 and 6) is in hand elsewhere: its two other click users are named here
+CLICK_MODULES = {"matting_render/cli.py", "matting_render/commands.py", "reflow6d/cli.py", "reflow6d/commands.py",
+                 "reflow6d/predict.py", "reflow6d/demo.py"}
 
 
 def _functions(path):
@@ -41,3 +46,12 @@ def test_help_imports_no_heavy_module(cli):
             "print(sorted(m for m in ('torch', 'bpy', 'mitsuba', 'trimesh') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_only_the_command_modules_import_click():
+    users = sorted(str(p.relative_to(REPO)) for p in LIBRARY if str(p.relative_to(REPO)) not in CLICK_MODULES
+                   for node in ast.walk(ast.parse(p.read_text()))
+                   if isinstance(node, (ast.Import, ast.ImportFrom))
+                   and any((a.name if isinstance(node, ast.Import) else node.module or "").split(".")[0] == "click"
+                           for a in node.names))
+    assert not users, f"stage modules that import click (move the command to commands.py): {users}"
