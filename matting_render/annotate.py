@@ -10,7 +10,7 @@ Work unit: one image (its selected instances). One Blender process renders the d
 one its mattes; per unit the files are written with atomic writers, then its record `SCENE/.annotate/IMID.json`
 (written last: the unit is done). A marker in `.annotate/pending/` names the instances being written, so a killed
 run's partial files are known to be annotate's and --resume may replace them. scene_rfa.json and the report are
-rebuilt from all records at the end of every run under `dataset.scene_json_lock`, so shards merge.
+rebuilt from all records at the end of every run under `work.scene_json_lock`, so shards merge.
 Screen: docs/ANNOTATE.md.
 """
 from __future__ import annotations
@@ -361,12 +361,12 @@ class Annotator:
     def write_instance(self, inst: bop.Instance, k: int, raw: dict, frames: Path, screen: float, blender: str,
                        seconds: float) -> dict:
         """xyz, mask_matte, flow and rho of one instance; its record entry (scene_rfa entry and report row)."""
-        from .dataset import instance_passes, rfa_entry, to_model_xyz, write_matte
+        from .instance_files import instance_passes, rfa_entry, to_model_xyz, write_instance_matte
         from .io import write_png, write_rgb_exr
 
         mask, pos = instance_passes(raw, k)
         write_rgb_exr(inst.path("xyz"), to_model_xyz(pos, inst.R, inst.t, mask))
-        matte, man = write_matte(inst.path("flow"), inst.path("rho"), frames)
+        matte, man = write_instance_matte(inst.path("flow"), inst.path("rho"), frames)
         write_png(inst.path("mask_matte"), matte.mask.astype(np.uint8) * 255)
         m = self.models[inst.obj_id]
         rfa = rfa_entry(inst.obj_id, screen, m.ior, man, matte, self.opts.recipe, blender,
@@ -430,8 +430,8 @@ def write_scene_rfa(scene: bop.Scene, recs: dict[int, dict]) -> None:
 def rebuild(root, split: str, report: Path) -> list[dict]:
     """scene_rfa.json of every scene of `split` with records, and the report of every annotated split, from the
     records; returns the report's rows."""
-    from .dataset import scene_json_lock
     from .io import write_json
+    from .work import scene_json_lock
 
     with scene_json_lock(root):
         for scene in bop.read_split(root, split).values():
@@ -516,7 +516,7 @@ def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, 
                      report=None, progress: bool = True, device: str = "auto") -> dict:
     """Annotate (the shard's part of) one split on `device` (devices.DEVICE_CHOICES); returns counts, timing and
     the report rows of its units."""
-    from .dataset import chunked, run_chunks, worker_threads
+    from .work import chunked, run_chunks, worker_threads
 
     device = choose_device(device)     # before the first write: a GPU that is not there is one line, exit 2
     root = Path(root)

@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .decode import LUMA, Matte, bits_to_int
+from .decode import LUMA, bits_to_int
 from .graycode import CodeSpace
+from .matte_files import Matte
 
 PUBLISHED_THRESHOLD = 190 / 255
 

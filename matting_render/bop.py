@@ -13,6 +13,7 @@ import numpy as np
 
 from . import io
 from .errors import InputError
+from .matte_files import Matte, read_matte_exrs
 
 DEPTH_SCALE = 0.1          # mm per depth PNG unit of the datasets this project writes (docs/FORMATS.md)
 SCENE_JSONS = ("scene_gt", "scene_gt_info", "scene_camera", "scene_rfa")
@@ -422,16 +423,12 @@ def read_depth_mm(inst: Instance) -> np.ndarray:
     return _checked(inst, inst.path("depth"), raw * inst.depth_scale)
 
 
-def read_matte(inst: Instance):
-    """The instance's matte (decode.Matte: flow px, valid, rho, amodal mask), sizes checked against the image."""
-    from .decode import Matte
-
-    flow, valid = io.read_flow_exr(inst.path("flow"))
-    rho = io.read_gray_exr(inst.path("rho"))
-    mask = read_mask(inst.path("mask"))
-    for kind, a in (("flow", flow), ("rho", rho), ("mask", mask)):
+def read_matte(inst: Instance) -> Matte:
+    """The instance's matte (flow px, valid, rho, amodal mask), sizes checked against the image."""
+    m = read_matte_exrs(inst.path("flow"), inst.path("rho"), read_mask(inst.path("mask")))
+    for kind, a in (("flow", m.flow), ("rho", m.rho), ("mask", m.mask)):
         _checked(inst, inst.path(kind), a)
-    return Matte(flow, valid, rho, mask)
+    return m
 
 
 def _checked(inst: Instance, path, a: np.ndarray) -> np.ndarray:

@@ -13,9 +13,10 @@ from .composite import composite, dataset_instances, load_background, validate
 from .config import RenderConfig, load_config
 from .crosscheck import DEFAULT_THRESHOLDS, RHO_OUTLIER_Z, crosscheck_dataset, report_table
 from .dataset import render_dataset
-from .decode import DecodeOptions, decode_folder, write_matte
+from .decode import DecodeOptions, decode_folder
 from .devices import DEVICE_CHOICES, DEVICE_HELP
 from .graycode import CodeSpace, write_pattern_set
+from .matte_files import write_matte
 from .mitsuba_setup import AUTO_VARIANTS
 from .recipe import RHO_ESTIMATORS, MatteRecipe
 from .render import DEFAULT_WORKERS

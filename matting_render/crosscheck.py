@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from . import bop
-from .decode import Matte
 from .errors import InputError
+from .matte_files import Matte
 from .mitsuba_render import render_rho, trace_refraction
 from .mitsuba_setup import libllvm_in_use, select_variant
 from .normals import CREASE_DEG

@@ -9,15 +9,9 @@ under a file lock, so shards that share a folder merge, and a rerun with --resum
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
-import contextlib
 import dataclasses
-import fcntl
 import json
-import math
-import os
 import shutil
-import sys
 import threading
 import time
 from pathlib import Path
@@ -28,79 +22,25 @@ from . import bop
 from .config import DatasetConfig
 from .devices import choose_device
 from .errors import InputError
+from .instance_files import amodal_extent, gt_info, instance_passes, rfa_entry, to_model_xyz, write_instance_matte
 from .render import DEFAULT_WORKERS
-
-SCENE_ID = 0           # every rendered split is one scene folder
-
-
-@dataclasses.dataclass(frozen=True)
-class Task:
-    split: str
-    im_id: int
-
-
-def scene_dir(out, split: str) -> Path:
-    return bop.scene_path(out, split, SCENE_ID)
-
-
-def part_path(out, task: Task) -> Path:
-    return scene_dir(out, task.split) / ".parts" / f"{task.im_id:06d}.json"
-
-
-def work_dir(out, task: Task) -> Path:
-    return Path(out) / ".work" / f"{task.split}_{task.im_id:06d}"
-
-
-def plan(cfg: DatasetConfig, shard: tuple[int, int] = (0, 1)) -> list[Task]:
-    """All images of all splits, in a fixed order; shard (k, n) keeps every n-th starting at k."""
-    tasks = [Task(s, i) for s, sc in cfg.splits.items() for i in range(sc.views)]
-    k, n = shard
-    return tasks[k::n]
-
+from .work import (
+    SCENE_ID,
+    Task,
+    chunked,
+    clean_temp_files,
+    part_path,
+    plan,
+    read_records,
+    run_chunks,
+    scene_dir,
+    scene_json_lock,
+    undo_failed_run,
+    work_dir,
+    worker_threads,
+)
 
 # ---------------------------------------------------------------------------------------- per-image maths
-def bbox(ys: np.ndarray, xs: np.ndarray) -> list[int]:
-    """BOP's calc_2d_bbox: [x_min, y_min, x_max - x_min, y_max - y_min]; [-1, -1, -1, -1] when empty."""
-    if len(xs) == 0:
-        return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
-
-
-def amodal_extent(mask: np.ndarray, K, R, t, mesh) -> tuple[int, list[int]]:
-    """(px_count_all, bbox_obj) as BOP's calc_gt_info gives them: over the whole silhouette, truncated part
-    included. BOP renders on a canvas 3x the image; here Blender's amodal mask is kept inside the image and only
-    an object that reaches past the frame is z-buffered on that canvas for the part outside."""
-    from .depth_render import mesh_arrays, render_depth
-    from .scene import project
-
-    h, w = mask.shape
-    verts, faces = mesh_arrays(mesh)
-    uv = project(K, verts @ np.asarray(R, np.float64).reshape(3, 3).T + np.asarray(t, np.float64))
-    if uv.min() >= 0 and uv[:, 0].max() <= w - 1 and uv[:, 1].max() <= h - 1:   # no pixel centre outside
-        ys, xs = np.nonzero(mask)
-        return int(mask.sum()), bbox(ys, xs)
-    K_big = np.asarray(K, np.float64).reshape(3, 3).copy()
-    K_big[0, 2] += w
-    K_big[1, 2] += h
-    big = render_depth((verts, faces), R, t, K_big, 3 * w, 3 * h) > 0
-    big[h:2 * h, w:2 * w] = mask
-    ys, xs = np.nonzero(big)
-    return int(big.sum()), bbox(ys - h, xs - w)
-
-
-def gt_info(mask: np.ndarray, visib: np.ndarray, depth_valid: np.ndarray, px_count_all: int,
-            box_obj: list[int]) -> dict:
-    vis = int(visib.sum())
-    ys, xs = np.nonzero(visib)
-    return {"bbox_obj": box_obj, "bbox_visib": bbox(ys, xs), "px_count_all": px_count_all,
-            "px_count_valid": int((mask & depth_valid).sum()), "px_count_visib": vis,
-            "visib_fract": float(vis / px_count_all) if px_count_all > 0 else 0.0}
-
-
-def to_model_xyz(pos_cam: np.ndarray, R, t, mask: np.ndarray) -> np.ndarray:
-    """Camera-frame first-hit points (mm) -> model coordinates, 0 outside the mask."""
-    xyz = (pos_cam.astype(np.float64) - np.asarray(t)) @ np.asarray(R)   # R^T (X - t), row vectors
-    return np.where(mask[..., None], xyz, 0.0).astype(np.float32)
 
 
 # -------------------------------------------------------------------------------------------- rendering
@@ -239,7 +179,7 @@ class Renderer:
         write_png(bop.map_path(d, "mask_visib", im_id, k), visib.astype(np.uint8) * 255)
         write_rgb_exr(bop.map_path(d, "xyz", im_id, k), to_model_xyz(pos, inst.R, inst.t, mask))
         t0 = time.perf_counter()
-        matte, man = write_matte(bop.map_path(d, "flow", im_id, k), bop.map_path(d, "rho", im_id, k), frames)
+        matte, man = write_instance_matte(bop.map_path(d, "flow", im_id, k), bop.map_path(d, "rho", im_id, k), frames)
         self.add_stage_s({"decode and matte files": time.perf_counter() - t0})
         m = self.models[inst.obj_id]
         gt = {"cam_R_m2c": [float(x) for x in np.ravel(inst.R)], "cam_t_m2c": [float(x) for x in inst.t],
@@ -255,73 +195,12 @@ class Renderer:
 
 
 # ----------------------------------------------------------------------------- per-instance files (render, annotate)
-def instance_passes(raw: dict, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Instance k's amodal mask and first-hit camera positions (mm) from render_scene.py's raw.npz: the passes of
-    the instance rendered alone when the image has several bodies, else those of the whole image."""
-    return (raw.get(f"amodal_index_{k}", raw["index"]) == k + 1,
-            raw.get(f"amodal_position_{k}", raw["position"]))
-
-
-def write_matte(flow_path, rho_path, frames: Path):
-    """Decode a calibration frame folder and write its flow and rho EXRs; returns (Matte, the folder's manifest)."""
-    from .decode import decode_folder
-    from .io import read_json, write_flow_exr, write_gray_exr
-
-    matte = decode_folder(frames)
-    man = read_json(Path(frames) / "manifest.json")
-    write_flow_exr(flow_path, matte.flow, matte.valid)
-    write_gray_exr(rho_path, np.clip(matte.rho, 0.0, 1.0))
-    return matte, man
-
-
-def rfa_entry(obj_id: int, screen_depth: float, ior: float, man: dict, matte, recipe, blender: str,
-              **renderer) -> dict:
-    """An instance's scene_rfa.json entry (docs/FORMATS.md): the recipe (`recipe.MatteRecipe`) as Blender applied
-    it (its frame manifest: adaptive sampling only above RHO_MIN_SAMPLES); `renderer`: further settings to record."""
-    made = man.get("renderer", {})
-    code_samples = int(made.get("code_samples", 1))
-    how = {k: made[k] for k in ("rho_estimator", "rho_noise_threshold", "frames_stacked") if k in made}
-    return {"obj_id": int(obj_id), "screen_depth_mm": float(screen_depth), "ior": float(ior), "code": man["code"],
-            "renderer": {"engine": "CYCLES", "blender": blender, "code_samples": code_samples,
-                         "rho_samples": int(recipe.rho_samples), "bsdf_code": "refraction", "bsdf_rho": "glass", **how,
-                         **renderer},
-            "valid_px": int((matte.valid & matte.mask).sum())}
 
 
 # -------------------------------------------------------------------------------------------- JSONs
 def camera_json(cfg: DatasetConfig) -> dict:
     c = cfg.camera
     return bop.camera_json(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
-
-
-def read_records(out, split: str) -> dict[int, dict]:
-    parts = scene_dir(out, split) / ".parts"
-    recs = {}
-    for p in sorted(parts.glob("[0-9]*.json")) if parts.is_dir() else []:
-        try:   # records are written atomically: an unreadable one is damage, not a killed run
-            r = json.loads(p.read_text())
-            recs[int(r["im_id"])] = r
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            raise InputError(p, "damaged image record; delete it and rerun with --resume to render that image "
-                                "again") from None
-    return recs
-
-
-@contextlib.contextmanager
-def scene_json_lock(out):
-    """Exclusive flock on the dataset folder itself (no lock file left behind). Shards that finish together take
-    turns rebuilding the scene JSONs, so the last to write has read every record written before it; unlocked,
-    a stale read-then-write could land last."""
-    fd = os.open(out, os.O_RDONLY)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
-        except OSError as e:   # NFS / Lustre may refuse flock on a directory: rebuild unlocked
-            print(f"warning: {out}: cannot lock the folder ({e.strerror}); if shards finished together, "
-                  "rerun one with --resume to rebuild the scene JSONs", file=sys.stderr)
-        yield
-    finally:
-        os.close(fd)   # releases the lock
 
 
 def write_scene_jsons(out, cfg: DatasetConfig) -> dict[str, int]:
@@ -344,18 +223,6 @@ def _write_scene_jsons(out, cfg: DatasetConfig) -> dict[str, int]:
     if "test" in cfg.splits:
         bop.write_targets(out, targets)
     return counts
-
-
-def _clean_temp_files(out, splits) -> None:
-    """Remove temporaries a killed run left (atomic writers' hidden names, the .work folder)."""
-    for split in splits:
-        d = scene_dir(out, split)
-        for sub in bop.MAP_DIRS + (".parts", ""):
-            folder = d / sub if sub else d
-            if folder.is_dir():
-                for p in folder.glob(".*.*"):
-                    if p.is_file():
-                        p.unlink(missing_ok=True)
 
 
 def config_fingerprint(cfg: DatasetConfig) -> dict:
@@ -417,29 +284,8 @@ def _prepare(cfg: DatasetConfig, out: Path, resume: bool) -> list:
     mdl.write_models(cfg, out, models)
     write_json(fp_path, fp)
     bop.write_camera(out, camera_json(cfg))
-    _clean_temp_files(out, cfg.splits)
+    clean_temp_files(out, cfg.splits)
     return models
-
-
-def _undo_failed_run(out: Path, tasks: list[Task], was: str) -> None:
-    """After a failure (full disk, Ctrl-C, a Blender error): drop this run's scratch. A folder that was new or
-    empty before the run (`was`: "new", "empty" or "used") and holds no finished image and no other shard's
-    scratch is emptied (and removed if new); finished images stay for --resume."""
-    for t in tasks:
-        shutil.rmtree(work_dir(out, t), ignore_errors=True)
-    work = out / ".work"
-    if work.is_dir() and not any(work.iterdir()):
-        work.rmdir()
-    if was == "used" or not out.is_dir() or work.exists() or any(out.glob("*/*/.parts/*.json")):
-        return
-    for p in list(out.iterdir()):
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
-    if was == "new":
-        with contextlib.suppress(OSError):
-            out.rmdir()
 
 
 def render_dataset(cfg: DatasetConfig, out, workers: int = DEFAULT_WORKERS, shard: tuple[int, int] = (0, 1),
@@ -463,7 +309,7 @@ def render_dataset(cfg: DatasetConfig, out, workers: int = DEFAULT_WORKERS, shar
         seconds, stage_s = _render_tasks(cfg, out, models, tasks, workers, chunk, threads, progress, device)
         counts = write_scene_jsons(out, cfg)
     except BaseException as e:
-        _undo_failed_run(out, tasks, was)
+        undo_failed_run(out, tasks, was)
         if isinstance(e, OSError):    # full disk, read-only folder: one line naming the file (or the dataset)
             raise InputError(e.filename or out, e.strerror or str(e)) from None
         raise
@@ -488,39 +334,3 @@ def stage_breakdown(stage_s: dict) -> dict[str, float]:
     if "BOP files" in out:
         out["BOP files"] -= out.get("decode and matte files", 0.0)
     return out
-
-
-def worker_threads(workers: int, threads: int | None = None) -> int:
-    """CPU threads per Blender process: every core unless given. With several workers the processes overlap on
-    purpose: each one's Python stretches (scene set-up, EXR and PNG writing, decode) leave cores to the others."""
-    return threads if threads is not None else max(1, os.cpu_count() or 1)
-
-
-def chunked(units: list, workers: int, chunk: int | None = None) -> list[list]:
-    """Units in chunks of `chunk` (default: up to 16, so that every worker gets work), one Blender process each."""
-    if chunk is None:
-        chunk = max(1, min(16, math.ceil(len(units) / max(1, workers) / 2)))
-    return [units[i:i + chunk] for i in range(0, len(units), chunk)]
-
-
-def run_chunks(work, chunks: list[list], workers: int, desc: str, unit: str, progress: bool = True,
-               weight=len) -> float:
-    """`work(chunk)` for every chunk on `workers` threads with a progress bar advanced by `weight(chunk)`; the
-    first failure cancels what has not started and is raised. Returns the seconds taken."""
-    from tqdm import tqdm
-
-    t0 = time.perf_counter()
-    bar = tqdm(total=sum(weight(c) for c in chunks), desc=desc, unit=unit, disable=not progress)
-    with cf.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        futs = {pool.submit(work, c): c for c in chunks}
-        try:
-            for f in cf.as_completed(futs):
-                f.result()
-                bar.update(weight(futs[f]))
-        except BaseException:
-            for f in futs:
-                f.cancel()
-            raise
-        finally:
-            bar.close()
-    return time.perf_counter() - t0

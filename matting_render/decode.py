@@ -20,24 +20,9 @@ from .errors import InputError
 from .graycode import CodeSpace
 from .io import read_exr, read_image, read_json, to_unit_float
 from .manifest import check_manifest
+from .matte_files import Matte
 
 LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
-
-
-@dataclass
-class Matte:
-    """Full-image matte. flow (H, W, 2) px = q - p, 0 where invalid; valid/mask bool; rho in [0, 1]."""
-
-    flow: np.ndarray
-    valid: np.ndarray
-    rho: np.ndarray
-    mask: np.ndarray
-    screen: ScreenMap | None = None   # the object-free screen map a photo was decoded with
-
-    @classmethod
-    def empty(cls, width: int, height: int) -> Matte:
-        return cls(np.zeros((height, width, 2), np.float32), np.ones((height, width), bool),
-                   np.ones((height, width), np.float32), np.zeros((height, width), bool))
 
 
 @dataclass(frozen=True)
@@ -556,21 +541,3 @@ def decode_folder(folder, opts: DecodeOptions = DecodeOptions(), reference=None)
         white = captured(man, frames, man["white"], "white").mean(axis=0)
         rho = (white @ LUMA) / np.maximum(read_single(folder / man["rho_reference"], shape), 1e-6)
     return decode(man, frames, opts, mask=mask, rho=rho, reference=screen)
-
-
-def write_matte(out, matte: Matte, previews: bool = True) -> list[Path]:
-    """flow.exr (R dx, G dy, B valid), rho.exr (Y), mask.exr (Y) and PNG previews."""
-    from .flowviz import flow_to_color
-    from .io import write_flow_exr, write_gray_exr, write_png
-
-    out = Path(out)
-    write_flow_exr(out / "flow.exr", matte.flow, matte.valid)
-    write_gray_exr(out / "rho.exr", matte.rho)
-    write_gray_exr(out / "mask.exr", matte.mask.astype(np.float32))
-    paths = [out / "flow.exr", out / "rho.exr", out / "mask.exr"]
-    if previews:
-        write_png(out / "flow.png", flow_to_color(matte.flow, matte.valid))
-        write_png(out / "rho.png", (np.clip(matte.rho, 0, 1) * 255 + 0.5).astype(np.uint8))
-        write_png(out / "mask.png", matte.mask.astype(np.uint8) * 255)
-        paths += [out / "flow.png", out / "rho.png", out / "mask.png"]
-    return paths

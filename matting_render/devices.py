@@ -25,7 +25,7 @@ DEVICE_HELP = "Cycles device: auto = OptiX, else CUDA, else the CPU (docs/RENDER
 
 @dataclass(frozen=True)
 class DeviceSettings:
-    """Cycles settings of one device. threads (the job's, `dataset.worker_threads`) are set on every device: on a
+    """Cycles settings of one device. threads (the job's, `work.worker_threads`) are set on every device: on a
     GPU they build the BVH and sync the scene."""
 
     cycles_type: str          # the preferences' compute_device_type ("NONE": the CPU)

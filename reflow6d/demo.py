@@ -43,9 +43,10 @@ def matte_showcase(out: Path) -> list[dict]:
     from matting_render.analytic import sphere_refraction
     from matting_render.backgrounds import procedural_background_srgb, srgb_to_linear
     from matting_render.composite import composite
-    from matting_render.decode import decode_folder, write_matte
+    from matting_render.decode import decode_folder
     from matting_render.flowviz import wheel_legend
     from matting_render.io import write_png
+    from matting_render.matte_files import write_matte
     from matting_render.models import centre, procedural
     from matting_render.recipe import MatteRecipe
     from matting_render.render import MatteView, render_calibration

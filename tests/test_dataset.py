@@ -204,8 +204,8 @@ def test_truncated_object_counts_its_whole_silhouette(cu):
     plate facing the camera, centred at column cu of a 64x48 image, edges between pixel centres."""
     import trimesh
 
-    from matting_render.dataset import amodal_extent
     from matting_render.depth_render import render_depth
+    from matting_render.instance_files import amodal_extent
 
     K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
     plate = trimesh.creation.box(extents=[200, 200, 1])      # 40 px at 500 mm
@@ -221,8 +221,9 @@ def test_scene_json_rebuild_waits_for_a_shard_holding_the_lock(tmp_path):
     """Two shards finishing together: the rebuild that waits for the lock sees the record the other shard wrote
     meanwhile, so the scene JSONs that land last are complete."""
     from matting_render.config import load_config
-    from matting_render.dataset import Task, part_path, scene_json_lock, write_scene_jsons
+    from matting_render.dataset import write_scene_jsons
     from matting_render.io import write_json
+    from matting_render.work import Task, part_path, scene_json_lock
 
     cfg = load_config(REPO / "configs" / "demo.yaml")
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from matting_render import devices, mitsuba_setup
-from matting_render.decode import Matte
 from matting_render.errors import InputError
+from matting_render.matte_files import Matte
 
 REPO = Path(__file__).resolve().parent.parent
 GPU = {"cuda": ["Fake RTX"], "optix": ["Fake RTX"]}

@@ -1,0 +1,57 @@
+"""The matte and its files, one owner: `Matte` (what decode makes, what bop reads), a BOP instance's flow and rho
+EXRs, and the folder `decode-graycode` writes (formats: docs/FORMATS.md)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .io import read_flow_exr, read_gray_exr, write_flow_exr, write_gray_exr
+
+
+@dataclass
+class Matte:
+    """Full-image matte. flow (H, W, 2) px = q - p, 0 where invalid; valid/mask bool; rho in [0, 1]."""
+
+    flow: np.ndarray
+    valid: np.ndarray
+    rho: np.ndarray
+    mask: np.ndarray
+    screen: object = None   # decode.ScreenMap: the object-free screen map a photo was decoded with
+
+    @classmethod
+    def empty(cls, width: int, height: int) -> Matte:
+        return cls(np.zeros((height, width, 2), np.float32), np.ones((height, width), bool),
+                   np.ones((height, width), np.float32), np.zeros((height, width), bool))
+
+
+def write_matte_exrs(flow_path, rho_path, matte: Matte) -> None:
+    """A BOP instance's flow EXR (R dx, G dy, B valid) and rho EXR (Y, clipped to [0, 1])."""
+    write_flow_exr(flow_path, matte.flow, matte.valid)
+    write_gray_exr(rho_path, np.clip(matte.rho, 0.0, 1.0))
+
+
+def read_matte_exrs(flow_path, rho_path, mask: np.ndarray) -> Matte:
+    """The matte of a flow and a rho EXR and its amodal mask (bop.read_matte checks the sizes)."""
+    flow, valid = read_flow_exr(flow_path)
+    return Matte(flow, valid, read_gray_exr(rho_path), mask)
+
+
+def write_matte(out, matte: Matte, previews: bool = True) -> list[Path]:
+    """A decoded folder (decode-graycode): flow.exr (R dx, G dy, B valid), rho.exr (Y), mask.exr (Y) and PNG
+    previews."""
+    from .flowviz import flow_to_color
+    from .io import write_png
+
+    out = Path(out)
+    write_flow_exr(out / "flow.exr", matte.flow, matte.valid)
+    write_gray_exr(out / "rho.exr", matte.rho)
+    write_gray_exr(out / "mask.exr", matte.mask.astype(np.float32))
+    paths = [out / "flow.exr", out / "rho.exr", out / "mask.exr"]
+    if previews:
+        write_png(out / "flow.png", flow_to_color(matte.flow, matte.valid))
+        write_png(out / "rho.png", (np.clip(matte.rho, 0, 1) * 255 + 0.5).astype(np.uint8))
+        write_png(out / "mask.png", matte.mask.astype(np.uint8) * 255)
+        paths += [out / "flow.png", out / "rho.png", out / "mask.png"]
+    return paths

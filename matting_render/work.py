@@ -1,0 +1,147 @@
+"""Work units of a dataset render: images as tasks in a fixed order, shards, chunks run on worker threads (one
+Blender process each), per-image records (`.parts/IMID.json`, written last: the image is done), the folder lock
+under which shards rebuild the scene JSONs, and the clean-up after a killed or failed run. `annotate` runs its own
+units through the same chunks, workers and lock."""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import dataclasses
+import fcntl
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from . import bop
+from .config import DatasetConfig
+from .errors import InputError
+
+SCENE_ID = 0           # every rendered split is one scene folder
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    split: str
+    im_id: int
+
+
+def scene_dir(out, split: str) -> Path:
+    return bop.scene_path(out, split, SCENE_ID)
+
+
+def part_path(out, task: Task) -> Path:
+    return scene_dir(out, task.split) / ".parts" / f"{task.im_id:06d}.json"
+
+
+def work_dir(out, task: Task) -> Path:
+    return Path(out) / ".work" / f"{task.split}_{task.im_id:06d}"
+
+
+def plan(cfg: DatasetConfig, shard: tuple[int, int] = (0, 1)) -> list[Task]:
+    """All images of all splits, in a fixed order; shard (k, n) keeps every n-th starting at k."""
+    tasks = [Task(s, i) for s, sc in cfg.splits.items() for i in range(sc.views)]
+    k, n = shard
+    return tasks[k::n]
+
+
+def read_records(out, split: str) -> dict[int, dict]:
+    parts = scene_dir(out, split) / ".parts"
+    recs = {}
+    for p in sorted(parts.glob("[0-9]*.json")) if parts.is_dir() else []:
+        try:   # records are written atomically: an unreadable one is damage, not a killed run
+            r = json.loads(p.read_text())
+            recs[int(r["im_id"])] = r
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise InputError(p, "damaged image record; delete it and rerun with --resume to render that image "
+                                "again") from None
+    return recs
+
+
+@contextlib.contextmanager
+def scene_json_lock(out):
+    """Exclusive flock on the dataset folder itself (no lock file left behind). Shards that finish together take
+    turns rebuilding the scene JSONs, so the last to write has read every record written before it; unlocked,
+    a stale read-then-write could land last."""
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError as e:   # NFS / Lustre may refuse flock on a directory: rebuild unlocked
+            print(f"warning: {out}: cannot lock the folder ({e.strerror}); if shards finished together, "
+                  "rerun one with --resume to rebuild the scene JSONs", file=sys.stderr)
+        yield
+    finally:
+        os.close(fd)   # releases the lock
+
+
+def clean_temp_files(out, splits) -> None:
+    """Remove temporaries a killed run left (atomic writers' hidden names, the .work folder)."""
+    for split in splits:
+        d = scene_dir(out, split)
+        for sub in bop.MAP_DIRS + (".parts", ""):
+            folder = d / sub if sub else d
+            if folder.is_dir():
+                for p in folder.glob(".*.*"):
+                    if p.is_file():
+                        p.unlink(missing_ok=True)
+
+
+def undo_failed_run(out: Path, tasks: list[Task], was: str) -> None:
+    """After a failure (full disk, Ctrl-C, a Blender error): drop this run's scratch. A folder that was new or
+    empty before the run (`was`: "new", "empty" or "used") and holds no finished image and no other shard's
+    scratch is emptied (and removed if new); finished images stay for --resume."""
+    for t in tasks:
+        shutil.rmtree(work_dir(out, t), ignore_errors=True)
+    work = out / ".work"
+    if work.is_dir() and not any(work.iterdir()):
+        work.rmdir()
+    if was == "used" or not out.is_dir() or work.exists() or any(out.glob("*/*/.parts/*.json")):
+        return
+    for p in list(out.iterdir()):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    if was == "new":
+        with contextlib.suppress(OSError):
+            out.rmdir()
+
+
+def worker_threads(workers: int, threads: int | None = None) -> int:
+    """CPU threads per Blender process: every core unless given. With several workers the processes overlap on
+    purpose: each one's Python stretches (scene set-up, EXR and PNG writing, decode) leave cores to the others."""
+    return threads if threads is not None else max(1, os.cpu_count() or 1)
+
+
+def chunked(units: list, workers: int, chunk: int | None = None) -> list[list]:
+    """Units in chunks of `chunk` (default: up to 16, so that every worker gets work), one Blender process each."""
+    if chunk is None:
+        chunk = max(1, min(16, math.ceil(len(units) / max(1, workers) / 2)))
+    return [units[i:i + chunk] for i in range(0, len(units), chunk)]
+
+
+def run_chunks(work, chunks: list[list], workers: int, desc: str, unit: str, progress: bool = True,
+               weight=len) -> float:
+    """`work(chunk)` for every chunk on `workers` threads with a progress bar advanced by `weight(chunk)`; the
+    first failure cancels what has not started and is raised. Returns the seconds taken."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    bar = tqdm(total=sum(weight(c) for c in chunks), desc=desc, unit=unit, disable=not progress)
+    with cf.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        futs = {pool.submit(work, c): c for c in chunks}
+        try:
+            for f in cf.as_completed(futs):
+                f.result()
+                bar.update(weight(futs[f]))
+        except BaseException:
+            for f in futs:
+                f.cancel()
+            raise
+        finally:
+            bar.close()
+    return time.perf_counter() - t0
