@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from matting_render.graycode import CodeSpace  # noqa: E402
 from matting_render.normals import read_shading_mesh, shading_mesh  # noqa: E402
 from matting_render.render import SceneImage, from_dict  # noqa: E402
-from matting_render.scene import distractor_mesh  # noqa: E402
+from matting_render.scenes.records import distractor_mesh  # noqa: E402
 
 DISTRACTOR_INDEX = 1000
 

@@ -1,4 +1,4 @@
-"""Rigid-body drops inside Blender (run by matting_render.tabletop.settle_many): bodies fall onto a table and
+"""Rigid-body drops inside Blender (run by matting_render.scenes.tabletop.settle_many): bodies fall onto a table and
 settle, one independent world after another in one process (a Blender start per chunk of images, not per image).
 
 Job: {"worlds": [{"bodies": [{"mesh_path", "R", "t"}, ...]}, ...], "table_half_mm": S, "frames": N, "threads": T}:

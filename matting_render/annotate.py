@@ -132,7 +132,7 @@ def repair_mesh(mesh, path):
 def load_model(root, obj_id: int, insts: list, opts: Options, iors: dict) -> Model:
     """One object's model, checked: found, readable, closed (or repaired with --repair)."""
     from . import io
-    from .scene import model_geom
+    from .scenes.common import model_geom
 
     path = find_model(root, opts.models_dir, obj_id)
     if path is None:

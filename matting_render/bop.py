@@ -312,6 +312,12 @@ class Instance:
         return f"{self.split}/{self.scene_id:06d}/{self.stem}"
 
     @property
+    def keeps_rgb(self) -> bool:
+        """The image's RGB is kept as rendered (scene_rfa names its scene kind, e.g. tabletop); without the key it
+        shows the objects in front of a screen image that a loader may replace through the matte."""
+        return "scene" in self.rfa
+
+    @property
     def stem(self) -> str:
         return instance_stem(self.im_id, self.gt_index)
 

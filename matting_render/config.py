@@ -20,6 +20,7 @@ from .validation import boolean, check_keys, choice, err, number, number_range, 
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 ROTATIONS = ("uniform", "upright")
 SPLITS = ("train_pbr", "test")
+SCENE_KINDS = ("screen", "tabletop")   # the names of scenes.kinds.KINDS (tested): config does not import the samplers
 
 
 @dataclass(frozen=True)
@@ -209,7 +210,7 @@ def _parse_scene(P: Path, data) -> SceneConfig:
         "screen_offset_mm": lambda w, v: number(P, w, v, float, 0.0, lo_open=True),
         "screen_depth_mm": lambda w, v: None if v is None else number(P, w, v, float, 0.0, lo_open=True),
         "max_tries": lambda w, v: number(P, w, v, int, 1),
-        "kind": lambda w, v: choice(P, w, v, ("screen", "tabletop")),
+        "kind": lambda w, v: choice(P, w, v, SCENE_KINDS),
         "table_half_mm": lambda w, v: number(P, w, v, float, 0.0, lo_open=True),
         "drop_area_mm": lambda w, v: number(P, w, v, float, 0.0, lo_open=True),
         "roll_deg": lambda w, v: number_range(P, w, v, float, -180.0),
@@ -226,13 +227,12 @@ def _parse_scene(P: Path, data) -> SceneConfig:
                 raise InputError(d, f"scene.{key}: no {'/'.join(suffixes)} files in the folder")
             scene = dataclasses.replace(scene, **{key: str(d)})
     if scene.kind == "tabletop":
-        from .tabletop import check_camera_ranges
         check_camera_ranges(P, scene.distance_mm, scene.elevation_deg, scene.roll_deg)
         if scene.drop_area_mm >= scene.table_half_mm:
             raise InputError(P, f"scene.drop_area_mm: {scene.drop_area_mm} mm reaches beyond the table "
                                 f"(table_half_mm {scene.table_half_mm})")
     # every object centre lies at camera z >= distance_mm[0] and has a volume: a screen there or nearer is
-    # never behind all of them (scene.sample_scene would redraw until it gives up)
+    # never behind all of them (scenes.screen.sample_scene would redraw until it gives up)
     if scene.screen_depth_mm is not None and scene.screen_depth_mm <= scene.distance_mm[0]:
         raise InputError(P, f"scene.screen_depth_mm: {scene.screen_depth_mm} mm is not behind the objects "
                             f"(their centres stand at {scene.distance_mm[0]} mm or farther, scene.distance_mm)")
@@ -269,6 +269,17 @@ def _parse_render(P: Path, data) -> RenderConfig:
         d = _existing_dir(P, render.backgrounds_dir, "render.backgrounds_dir is not a folder")
         render = dataclasses.replace(render, backgrounds_dir=str(d))
     return render
+
+
+def check_camera_ranges(where: str, distance_mm, elevation_deg, roll_deg) -> None:
+    """One line naming the first impossible range (`where`: the config file or caller)."""
+    for key, (lo, hi), low, high in (("distance_mm", distance_mm, 1e-9, math.inf),
+                                     ("elevation_deg", elevation_deg, -90.0, 90.0),
+                                     ("roll_deg", roll_deg, -180.0, 180.0)):
+        if not lo <= hi:
+            raise InputError(where, f"scene.{key}: min {lo} > max {hi}")
+        if lo < low or hi > high:
+            raise InputError(where, f"scene.{key}: [{lo}, {hi}] is outside [{low}, {high}]")
 
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")

@@ -1,11 +1,12 @@
 """BOP dataset writer behind the `render` command: scenes -> Blender renders + mattes -> BOP folders and JSONs.
 
-Work unit: one image of a split. Its scene comes from `scene.sample_scene(cfg, .., split seed, im_id)`, so any
-process can render any image and get the same result (shards, workers and resumed runs agree). Images are
-rendered in chunks (one Blender process for the RGB / data passes of a chunk, one for the mattes of all its
-instances), then written per image with atomic writers; the image's record `.parts/IMID.json` is written last and
-marks it done. Scene JSONs (`scene_gt.json` ...) are rebuilt from all records at the end of every run, atomically and
-under a file lock, so shards that share a folder merge, and a rerun with --resume renders only images without a record.
+Work unit: one image of a split (`work.py`). Its scene comes from its kind's sampler (`scenes.kinds.KINDS`, seeded
+by the split seed and im_id), so any process can render any image and get the same result (shards, workers and
+resumed runs agree). Images are rendered in chunks (one Blender process for the RGB / data passes and the mattes of
+a chunk), then written per image with atomic writers; the image's record `.parts/IMID.json` is written last and
+marks it done. Scene JSONs (`scene_gt.json` ...) are rebuilt from all records at the end of every run, atomically
+and under a file lock, so shards that share a folder merge, and a rerun with --resume renders only images without
+a record.
 """
 from __future__ import annotations
 
@@ -40,37 +41,31 @@ from .work import (
     worker_threads,
 )
 
-# ---------------------------------------------------------------------------------------- per-image maths
-
 
 # -------------------------------------------------------------------------------------------- rendering
 class Renderer:
     """Renders chunks of images of one dataset folder; thread-safe (all state per call)."""
 
     def __init__(self, cfg: DatasetConfig, out, models, threads: int = 0, device: str = "cpu"):
-        from . import scene as sc
         from .backgrounds import BackgroundSource
 
         self.cfg, self.out, self.threads, self.device = cfg, Path(out), threads, device
         self.stage_s: dict[str, float] = {}     # seconds per stage, summed over chunks (see `add_stage_s`)
         self._stage_lock = threading.Lock()
         self.models = {m.obj_id: m for m in models}
-        self.geoms = {m.obj_id: sc.model_geom(m.mesh) for m in models}
         self.backgrounds = BackgroundSource(cfg.render.backgrounds_dir if cfg.render.backgrounds == "dir" else None)
 
     def sample(self, tasks: list[Task], work: dict) -> dict:
-        """The tasks' scenes {task: scene.Scene}; tabletop scenes are settled by physics here, a chunk's drops in one
-        Blender process. `work`: {task: its scratch folder}."""
-        from . import scene as sc
-        from .tabletop import sample_tabletops
+        """The tasks' scenes {task: scenes.records.Scene} from the config's kind (scenes.kinds.KINDS), a split's
+        images in one call (tabletop: a chunk's drops in one Blender process). `work`: {task: its scratch folder}."""
+        from .scenes.kinds import KINDS
 
-        if self.cfg.scene.kind == "screen":
-            return {t: sc.sample_scene(self.cfg, self.geoms, self.cfg.splits[t.split].seed, t.im_id) for t in tasks}
+        sampler = KINDS[self.cfg.scene.kind]
         models = {i: (self.mesh_path(i), m.mesh) for i, m in self.models.items()}
         scenes = {}
         for split in dict.fromkeys(t.split for t in tasks):
             group = [t for t in tasks if t.split == split]
-            found = sample_tabletops(self.cfg, models, self.cfg.splits[split].seed,
+            found = sampler(self.cfg, models, self.cfg.splits[split].seed,
                                      [(t.im_id, work[t]) for t in group], threads=self.threads)
             scenes.update(zip(group, found, strict=True))
         return scenes
@@ -85,7 +80,7 @@ class Renderer:
         from .render import MatteView, SceneImage, SceneObject
 
         cfg, cam = self.cfg, self.cfg.camera
-        if cfg.scene.kind == "screen":
+        if not s.keeps_rgb:   # the screen shows a background image behind the objects
             bg = self.backgrounds.srgb(cam.width, cam.height, np.random.default_rng(s.background_seed))
             write_png(work / "background.png", (bg * 255 + 0.5).astype(np.uint8))
         image = SceneImage(
@@ -155,7 +150,7 @@ class Renderer:
                   np.clip(np.rint(z / bop.DEPTH_SCALE), 0, 65535).astype(np.uint16))
         gt, info, rfa = [], [], []
         for k, inst in enumerate(s.instances):
-            entries = self.write_instance(d, task.im_id, k, inst, raw, work / f"matte_{k}", s.screen_depth, blender)
+            entries = self.write_instance(d, task.im_id, k, inst, raw, work / f"matte_{k}", s, blender)
             for out, entry in zip((gt, info, rfa), entries):
                 out.append(entry)
         cam = self.cfg.camera
@@ -166,8 +161,7 @@ class Renderer:
         self.add_stage_s({"BOP files": time.perf_counter() - t0})   # includes the decode, subtracted in stage_breakdown
         return record
 
-    def write_instance(self, d: Path, im_id: int, k: int, inst, raw: dict, frames: Path, screen_depth: float,
-                       blender: str):
+    def write_instance(self, d: Path, im_id: int, k: int, inst, raw: dict, frames: Path, s, blender: str):
         """Masks, xyz and the decoded matte of instance k; returns its scene_gt, scene_gt_info, scene_rfa entries."""
         from .io import write_png, write_rgb_exr
 
@@ -185,12 +179,12 @@ class Renderer:
         gt = {"cam_R_m2c": [float(x) for x in np.ravel(inst.R)], "cam_t_m2c": [float(x) for x in inst.t],
               "obj_id": int(inst.obj_id)}
         info = gt_info(mask, visib, idx > 0, *amodal_extent(mask, K, inst.R, inst.t, m.mesh))
-        rfa = rfa_entry(inst.obj_id, screen_depth, m.ior, man, matte, cfg.render.matte, blender,
+        rfa = rfa_entry(inst.obj_id, s.screen_depth, m.ior, man, matte, cfg.render.matte, blender,
                         rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise,
                         denoise_quality=cfg.render.denoise_quality or "high", crease_deg=cfg.render.crease_deg,
                         device=self.device)
-        if cfg.scene.kind == "tabletop":    # the RGB is not the matte over a screen image (reflow6d.data)
-            rfa["scene"] = "tabletop"
+        if s.keeps_rgb:    # the RGB is not the matte over a screen image: the loader keeps it (bop.Instance)
+            rfa["scene"] = s.kind
         return gt, info, rfa
 
 
@@ -260,12 +254,13 @@ def _comparable(fingerprint: dict) -> dict:
 def check_scenes_fit(cfg: DatasetConfig, models) -> None:
     """Sample the first image of every split before anything is written: constraints no scene can meet are a
     config error (InputError naming the config), not a failure halfway through a render."""
-    from . import scene as sc
+    from .scenes.common import model_geom
+    from .scenes.screen import sample_scene
 
-    geoms = {m.obj_id: sc.model_geom(m.mesh) for m in models}
-    for split in cfg.splits.values():
+    geoms = {m.obj_id: model_geom(m.mesh) for m in models}
+    for split in cfg.splits.values():   # the screen sampler for every kind: a tabletop's drops need Blender
         if split.views > 0:
-            sc.sample_scene(cfg, geoms, split.seed, 0)
+            sample_scene(cfg, geoms, split.seed, 0)
 
 
 def _prepare(cfg: DatasetConfig, out: Path, resume: bool) -> list:

@@ -20,7 +20,7 @@ def amodal_extent(mask: np.ndarray, K, R, t, mesh) -> tuple[int, list[int]]:
     included. BOP renders on a canvas 3x the image; here Blender's amodal mask is kept inside the image and only
     an object that reaches past the frame is z-buffered on that canvas for the part outside."""
     from .depth_render import mesh_arrays, render_depth
-    from .scene import project
+    from .geometry import project
 
     h, w = mask.shape
     verts, faces = mesh_arrays(mesh)

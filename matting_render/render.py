@@ -28,7 +28,7 @@ from pathlib import Path
 from .errors import InputError
 from .normals import CREASE_DEG, warn_once
 from .recipe import RHO_ESTIMATORS, MatteRecipe
-from .scene import Distractor, Light  # the sampler's records travel to Blender as they are
+from .scenes.records import Distractor, Light, Tabletop  # the sampler's records travel to Blender as they are
 
 REPO = Path(__file__).resolve().parent.parent
 # Two Blender processes at once by default (render, annotate): while one chunk's views are decoded and written
@@ -76,41 +76,6 @@ class SceneObject:
     t: list
     ior: float
     crease_deg: float = CREASE_DEG  # as MatteView's
-
-
-@dataclass
-class AreaLight:
-    """A square area light above a table (table frame, mm), facing the table's centre."""
-
-    position: list
-    size_mm: float
-    power_w: float
-    color: list
-
-
-@dataclass
-class Tabletop:
-    """A table under a SceneImage's bodies, lit by a sky and area lights, instead of the calibration screen.
-    The table frame: z up, its top the plane z = 0, centred at the origin (docs/SCENES.md)."""
-
-    R: list               # table frame -> OpenCV camera
-    t: list               # mm
-    half_mm: float        # the table top is 2 half_mm square
-    colors: list          # two linear RGB colours of its procedural texture
-    roughness: float
-    texture_cells_per_m: float
-    sun_elevation_deg: float
-    sun_azimuth_deg: float
-    sky_strength: float
-    area_lights: list[AreaLight] = field(default_factory=list)
-    texture: str = ""                 # a photo for the table top instead of the procedural texture
-    texture_tile_mm: float = 500.0    # the photo's side on the table (repeated by mirroring)
-    texture_rotation_deg: float = 0.0
-    walls: bool = False               # one-sided walls along the table's edges (see-through from outside)
-    wall_color: list = field(default_factory=lambda: [0.6, 0.6, 0.6])
-    hdri: str = ""                    # an environment map instead of the sky
-    hdri_rotation_deg: float = 0.0    # about the table's up
-    hdri_strength: float = 1.0
 
 
 @dataclass

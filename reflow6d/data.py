@@ -396,7 +396,7 @@ class BOPMatteDataset(CropDataset):
         ins = self.instances[i]
         H, W = frame["rgb"].shape[:2]
         return CropRecord(ins.obj_id, ins.R, ins.t, ins.K, training_box(ins, self.cfg.bbox_type), (W, H),
-                          ins.rfa.get("scene", "screen") == "screen")
+                          not ins.keeps_rgb)
 
 
 def map_targets(fr: dict, model: ObjectModel, center, side: float, n: int) -> dict:

@@ -20,7 +20,7 @@ from matting_render.render import (
     from_dict,
     render_calibration,
 )
-from matting_render.scene import Light
+from matting_render.scenes.records import Light
 
 W, H = 96, 72
 RADIUS, CENTER, SCREEN = 50.0, [5.0, -3.0, 400.0], 700.0

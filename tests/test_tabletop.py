@@ -7,7 +7,7 @@ import trimesh
 from matting_render.errors import InputError
 from matting_render.geometry import project_posed
 from matting_render.models import centre, procedural
-from matting_render.tabletop import camera_on_shell, drop_poses, posed_vertices, sample_camera, settle
+from matting_render.scenes.tabletop import camera_on_shell, drop_poses, posed_vertices, sample_camera, settle
 
 TABLE_HALF = 400.0
 
@@ -119,15 +119,8 @@ def test_tabletop_image_masks_visibility_and_the_unoccluded_matte(tmp_path):
     import dataclasses
 
     from matting_render.decode import decode_folder
-    from matting_render.render import (
-        AreaLight,
-        MatteView,
-        SceneImage,
-        SceneObject,
-        Tabletop,
-        render_calibration,
-        run_blender_script,
-    )
+    from matting_render.render import MatteView, SceneImage, SceneObject, render_calibration, run_blender_script
+    from matting_render.scenes.records import AreaLight, Tabletop
 
     W, H, K = 160, 120, [[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]]
     ball = tmp_path / "ball.ply"
@@ -183,8 +176,8 @@ def test_tabletop_assets_photo_table_environment_map_mesh_distractor_and_walls(t
     import dataclasses
 
     from matting_render.depth_render import mesh_arrays, render_depth
-    from matting_render.render import AreaLight, SceneImage, Tabletop, run_blender_script
-    from matting_render.scene import Distractor, distractor_mesh
+    from matting_render.render import SceneImage, run_blender_script
+    from matting_render.scenes.records import AreaLight, Distractor, Tabletop, distractor_mesh
 
     assets = _assets(tmp_path / "assets")
     W, H, K = 160, 120, [[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]]

@@ -1,4 +1,4 @@
-"""Tabletop scenes (issue 14, in progress): glass objects and distractors dropped on a table and settled by
+"""Scene kind `tabletop` (issue 14): glass objects and distractors dropped on a table and settled by
 Bullet, seen from cameras on a shell around them.
 
 The table frame: millimetres, z up, the table top is the plane z = 0 centred at the origin. `drop_poses` places
@@ -15,9 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ASSET_FOLDERS, asset_files
-from .errors import InputError
-from .geometry import project_posed, random_rotations
+from ..config import ASSET_FOLDERS, asset_files, check_camera_ranges
+from ..errors import InputError
+from ..geometry import project_posed, random_rotations
+from .common import visible_fraction
+from .records import AreaLight, Distractor, Instance, Scene, Tabletop, distractor_mesh
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,7 @@ def settle(bodies: list[Body], table_half_mm: float, frames: int = 600, threads:
 def settle_many(worlds: list[list[Body]], table_half_mm: float, frames: int = 600, threads: int = 0,
                 work_dir=None) -> list[tuple[list[Body], dict]]:
     """`settle` for several independent drops in one Blender process (blender_scripts/settle.py)."""
-    from .render import run_blender_script
+    from ..render import run_blender_script
 
     job = {"worlds": [{"bodies": [{"mesh_path": b.mesh_path, "R": [list(r) for r in b.R], "t": list(b.t)}
                                   for b in bodies]} for bodies in worlds],
@@ -81,17 +83,6 @@ def settle_many(worlds: list[list[Body]], table_half_mm: float, frames: int = 60
 def posed_vertices(body: Body, mesh) -> np.ndarray:
     """The mesh's vertices in the table frame (mm)."""
     return np.asarray(mesh.vertices, np.float64) @ np.asarray(body.R).T + np.asarray(body.t)
-
-
-def check_camera_ranges(where: str, distance_mm, elevation_deg, roll_deg) -> None:
-    """One line naming the first impossible range (`where`: the config file or caller)."""
-    for key, (lo, hi), low, high in (("distance_mm", distance_mm, 1e-9, np.inf),
-                                     ("elevation_deg", elevation_deg, -90.0, 90.0),
-                                     ("roll_deg", roll_deg, -180.0, 180.0)):
-        if not lo <= hi:
-            raise InputError(where, f"scene.{key}: min {lo} > max {hi}")
-        if lo < low or hi > high:
-            raise InputError(where, f"scene.{key}: [{lo}, {hi}] is outside [{low}, {high}]")
 
 
 def camera_on_shell(target, distance_mm: float, azimuth_deg: float, elevation_deg: float,
@@ -146,7 +137,7 @@ class _Drop:
     im_id: int
     rng: np.random.Generator
     chosen: list          # glass obj_ids
-    distractors: list     # [(scene.Distractor, its mesh file)]
+    distractors: list     # [(records.Distractor, its mesh file)]
     meshes: list          # [(mesh file, trimesh)], glass first
     rest: list | None = None
 
@@ -162,8 +153,8 @@ def sample_tabletops(cfg, models: dict, split_seed: int, images: list, threads: 
     process), a camera on the shell around the glass objects' centre that keeps every one at least
     min_visible_fraction visible (bounding-sphere occlusion, as the screen scenes), the table's look, the sky and
     area lights. Each image has its own generator (split seed, im_id): the scenes do not depend on how images are
-    batched. `models`: {obj_id: (mesh file, trimesh in mm)}. Returns scene.Scene objects in camera coordinates
-    with their render.Tabletop. Distractor meshes for the physics go to each image's work folder."""
+    batched. `models`: {obj_id: (mesh file, trimesh in mm)}. Returns records.Scene objects in camera coordinates
+    with their records.Tabletop. Distractor meshes for the physics go to each image's work folder."""
     from pathlib import Path
 
     # each asset folder listed once for all the images: {scene key: files ([] when unset)}
@@ -191,8 +182,6 @@ def sample_tabletops(cfg, models: dict, split_seed: int, images: list, threads: 
 
 def _draw_bodies(cfg, models: dict, split_seed: int, im_id: int, work, mesh_files: list) -> _Drop:
     """The image's glass objects and distractors (their meshes written to `work`)."""
-    from .scene import distractor_mesh
-
     sc = cfg.scene
     rng = np.random.default_rng([int(split_seed), int(im_id)])
     obj_ids = sorted(models)
@@ -212,8 +201,7 @@ def _draw_bodies(cfg, models: dict, split_seed: int, im_id: int, work, mesh_file
 def _draw_distractor(rng: np.random.Generator, mesh_files: list):
     """A box or cylinder 30-90 mm, or (given mesh files) one of them scaled to a largest extent of 40-120 mm; a
     random PBR material (colour, roughness, a third of them metallic). Its pose is set by the drop."""
-    from .io import read_mesh
-    from .scene import Distractor
+    from ..io import read_mesh
 
     color = rng.uniform(0.05, 0.9, size=3).tolist()
     look = {"roughness": float(rng.uniform(0.1, 0.9)), "metallic": float(rng.uniform() < 1 / 3)}
@@ -233,7 +221,7 @@ def _draw_distractor(rng: np.random.Generator, mesh_files: list):
 
 
 def _table_assets(sc, rng: np.random.Generator, assets: dict) -> dict:
-    """render.Tabletop's optional parts: a photo on the table, walls, an environment map (drawn only when set)."""
+    """records.Tabletop's optional parts: a photo on the table, walls, an environment map (drawn only when set)."""
     out = {}
     if sc.table_textures_dir:
         files = assets["table_textures_dir"]
@@ -249,10 +237,7 @@ def _table_assets(sc, rng: np.random.Generator, assets: dict) -> dict:
 
 
 def _place_camera(cfg, d: _Drop, assets: dict):
-    """The settled image's camera, screen depth, table look and lights: its scene.Scene."""
-    from .render import AreaLight, Tabletop
-    from .scene import Instance, Scene, visible_fraction
-
+    """The settled image's camera, screen depth, table look and lights: its records.Scene."""
     sc, cam, rng, n_obj = cfg.scene, cfg.camera, d.rng, len(d.chosen)
     posed = [posed_vertices(b, m) for b, (_, m) in zip(d.rest, d.meshes, strict=True)]
     spheres = [(v.mean(0), float(np.linalg.norm(v - v.mean(0), axis=1).max())) for v in posed]
@@ -288,4 +273,5 @@ def _place_camera(cfg, d: _Drop, assets: dict):
                      sun_elevation_deg=float(rng.uniform(*sc.sun_elevation_deg)),
                      sun_azimuth_deg=float(rng.uniform(0, 360)), sky_strength=float(rng.uniform(*sc.sky_strength)),
                      area_lights=lights, **_table_assets(sc, rng, assets))
-    return Scene(int(d.im_id), instances, dis, screen, background_seed=int(rng.integers(2 ** 31)), tabletop=table)
+    return Scene(int(d.im_id), instances, dis, screen, background_seed=int(rng.integers(2 ** 31)), tabletop=table,
+                 kind="tabletop", keeps_rgb=True)

@@ -1,4 +1,5 @@
-"""Seeded scene sampler (numpy only): object poses, distractors, screen depth, lights, background.
+"""Scene kind `screen`: objects and distractors in front of the calibration screen (object poses, screen depth,
+point lights, the background image's seed).
 
 Image `im_id` of a split draws from `np.random.default_rng([split_seed, im_id])`, so a scene depends only on the
 config, the split's seed and its id: shards, workers and resumed runs all see the same scenes.
@@ -10,86 +11,15 @@ must project inside the image and not behind the bounding sphere of a nearer obj
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import DatasetConfig
-from .errors import InputError
-from .geometry import project, random_rotations
-
-
-@dataclass
-class Instance:
-    obj_id: int
-    R: list           # 3x3 row-major lists (JSON-ready)
-    t: list           # mm
-
-
-@dataclass
-class Distractor:
-    kind: str         # box | cylinder | mesh
-    size: list        # mm (x, y, z extents; a mesh's: its box's after scaling)
-    R: list
-    t: list
-    color: list       # linear RGB
-    roughness: float = 0.6
-    metallic: float = 0.0
-    mesh_path: str = ""   # kind mesh: the file, centred on its box and scaled by `scale`
-    scale: float = 1.0
-
-
-def distractor_mesh(d: Distractor):
-    """The distractor's mesh (mm, centred at its origin): a box of its size, a cylinder (48 sections), or its mesh
-    file centred on its bounding box and scaled."""
-    import trimesh
-    sx, _, sz = d.size
-    if d.kind == "mesh":
-        from .io import read_mesh
-        m = read_mesh(d.mesh_path)
-        m.apply_translation(-m.bounds.mean(0))
-        m.apply_scale(d.scale)
-        return m
-    if d.kind == "box":
-        return trimesh.creation.box(extents=list(d.size))
-    return trimesh.creation.cylinder(radius=sx / 2, height=sz, sections=48)
-
-
-@dataclass
-class Light:
-    position: list    # camera frame, mm
-    power_w: float
-    color: list
-
-
-@dataclass
-class Scene:
-    im_id: int
-    instances: list[Instance]
-    distractors: list[Distractor] = field(default_factory=list)
-    screen_depth: float = 0.0          # mm, camera z of the background / code screen
-    lights: list[Light] = field(default_factory=list)
-    world_color: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    world_strength: float = 0.0
-    background_seed: int = 0
-    tabletop: object = None            # render.Tabletop of a tabletop scene (docs/SCENES.md), else None
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-@dataclass
-class ModelGeom:
-    """What the sampler needs to know of a model: surface samples and its extent (mm, model frame)."""
-    points: np.ndarray     # (N, 3)
-    radius: float          # bounding-sphere radius about the origin
-    min_z: float           # lowest model z (the bottom when upright)
-
-
-def model_geom(mesh, n_points: int = 1500) -> ModelGeom:
-    v = np.asarray(mesh.vertices, np.float64)
-    step = max(1, len(v) // n_points)
-    return ModelGeom(v[::step], float(np.linalg.norm(v, axis=1).max()), float(v[:, 2].min()))
+from ..config import DatasetConfig
+from ..errors import InputError
+from ..geometry import random_rotations
+from .common import ModelGeom, model_geom, visible_fraction
+from .records import Distractor, Instance, Light, Scene
 
 
 # ------------------------------------------------------------------------------------------- rotations
@@ -107,24 +37,18 @@ def upright_rotation(up: np.ndarray, yaw: float) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ visibility
-def visible_fraction(K, width, height, X: np.ndarray, occluders: list[tuple[np.ndarray, float]]) -> float:
-    """Fraction of camera-frame points X that project inside the image and in front of every occluder sphere."""
-    if (X[:, 2] <= 1.0).any():
-        return 0.0
-    uv = project(K, X)
-    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= height - 0.5)
-    d = X / np.linalg.norm(X, axis=1, keepdims=True)
-    for c, r in occluders:
-        along = d @ c                                   # ray parameter of the closest approach to the centre
-        miss2 = np.sum(c * c) - along ** 2
-        hit = (miss2 < r * r) & (along - np.sqrt(np.maximum(r * r - miss2, 0)) < np.linalg.norm(X, axis=1))
-        inside &= ~hit
-    return float(inside.mean())
 
 
 # --------------------------------------------------------------------------------------------- sampler
 def _ray(K, u, v) -> np.ndarray:
     return np.linalg.solve(np.asarray(K, np.float64), np.array([u, v, 1.0]))
+
+
+def sample_scenes(cfg: DatasetConfig, models: dict, split_seed: int, images: list, threads: int = 0) -> list[Scene]:
+    """The kinds' sampler (scenes.kinds): `sample_scene` of every image [(im_id, scratch folder)]; models: {obj_id:
+    (mesh file, trimesh)}. No Blender here: `threads` is unused."""
+    geoms = {i: model_geom(mesh) for i, (_, mesh) in models.items()}
+    return [sample_scene(cfg, geoms, split_seed, im_id) for im_id, _ in images]
 
 
 def sample_scene(cfg: DatasetConfig, geoms: dict[int, ModelGeom], split_seed: int, im_id: int) -> Scene:
