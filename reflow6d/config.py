@@ -99,6 +99,11 @@ class TrainConfig:
     channels_last: bool = True     # NHWC convolutions (what training always ran before the switch)
     pnp_gt_iters: int = 0          # Patch-PnP reads the GT maps for the first N iterations (a warm start on exact maps)
     grad_share_every: int = 100    # log each loss term's share of the backbone's gradient every N iterations (0: off)
+    val_every: int = 0             # score the validation subset every N iterations and at the end (0: off)
+    val_data: str = ""             # a pack whose test crops validate; empty: the training pack's own
+    val_targets: int = 50          # the first N test targets of that pack (a fixed subset)
+    ema: float = 0.0               # decay of an EMA of the weights, scored beside them (0: off; e.g. 0.999)
+    tensorboard: bool = True       # event files in the run folder (`tensorboard --logdir runs/`)
 
 
 @dataclass
@@ -200,7 +205,9 @@ FIELDS = {
               "weight_decay": _float(0.0), "warmup_iters": _int(0), "warmup_factor": _float(0.0, 1.0),
               "anneal_point": _float(0.0, 1.0), "log_every": _int(1), "ckpt_every": _int(1),
               "seed": _int(0, 2 ** 31 - 1), "device": _device, "amp": _choice(AMP_MODES),
-              "channels_last": _bool, "pnp_gt_iters": _int(0), "grad_share_every": _int(0)},
+              "channels_last": _bool, "pnp_gt_iters": _int(0), "grad_share_every": _int(0),
+              "val_every": _int(0), "val_data": _str(), "val_targets": _int(1), "ema": _float(0.0, 1.0, hi_open=True),
+              "tensorboard": _bool},
 }
 
 

@@ -649,6 +649,47 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
     return result, {"metrics_json": mj, "metrics_md": md, "csv": csv, "overlays": overlays}
 
 
+class PackTest:
+    """A pack's test crops ready to score (GT visible boxes): its images, the _Model of each target object, and
+    the targets, all of them or the first `n_targets` (a fixed subset: validation during training)."""
+
+    def __init__(self, pack, n_targets: int | None = None):
+        from .data import symmetry_transformations
+
+        test = pack.meta["test"]
+        if not test.get("n"):
+            raise InputError(pack.path, "holds no test crops (packed with --test-split '')")
+        self.pack, self.test = pack, test
+        self.targets = test["targets"][:n_targets] if n_targets else test["targets"]
+        self.images = {(im["scene_id"], im["im_id"]): (k, im) for k, im in enumerate(test["images"])}
+        self.models = {}
+        for o in sorted({t["obj_id"] for t in self.targets}):
+            info = pack.models_info[o]
+            self.models[o] = _Model(info, pack.mesh(o), symmetry_transformations(pack.object_model(o),
+                                                                                  M.MAX_SYM_DISC_STEP),
+                                    M.model_keypoints(info))
+        self._wanted = {(t["scene_id"], t["im_id"]) for t in self.targets}
+
+    def estimates(self, predictors, progress=True) -> list[dict]:
+        jobs = {k: v for k, v in _pack_jobs(self.pack, predictors).items() if k in self._wanted}
+        return _per_predictor(predictors, jobs, lambda p, mine: _run_on_windows(p, mine, self.images, progress))
+
+    def score(self, estimates, vsd=True, progress=True) -> dict:
+        pack, test = self.pack, self.test
+
+        def view(scene_id, im_id, im_targets, want_depth):
+            from .pack import test_depth
+
+            k, im = self.images[(scene_id, im_id)]
+            valid = _gt_valid(im["gts"], im["gt_info"], im_targets, visib_gt_min=-1.0)
+            return _ImageView(scene_id, im_id, im["gts"], np.asarray(im["K"], np.float64).reshape(3, 3), valid,
+                              im["width"], test_depth(pack, k) if want_depth else None)
+
+        head = {"dataset": pack.meta["dataset"], "split": test["split"], "targets": test["targets_source"],
+                "image_width": test["image_width"]}
+        return score_estimates(head, self.targets, view, self.models, estimates, vsd, progress=progress)
+
+
 def evaluate_pack(pack_path, checkpoint, out, method="reflow6d", device="cpu", vsd=True, progress=True,
                   runtime="auto") -> tuple[dict, dict]:
     """evaluate_checkpoint on a pack's test crops (reflow6d.pack: the GT visible boxes; no overlays, the pack holds
@@ -657,36 +698,14 @@ def evaluate_pack(pack_path, checkpoint, out, method="reflow6d", device="cpu", v
     from .pack import read_pack
 
     pack, out = read_pack(pack_path), Path(out)
-    test = pack.meta["test"]
-    if not test.get("n"):
-        raise InputError(pack.path, "holds no test crops (packed with --test-split '')")
+    test = PackTest(pack)
     predictors = _predictors(_checkpoint_files(checkpoint), device, pack.models_info, pack.names, pack.path,
                              pack.path, runtime)
-    images = {(im["scene_id"], im["im_id"]): (k, im) for k, im in enumerate(test["images"])}
-    estimates = _per_predictor(predictors, _pack_jobs(pack, predictors),
-                               lambda p, mine: _run_on_windows(p, mine, images, progress))
+    estimates = test.estimates(predictors, progress)
     out.mkdir(parents=True, exist_ok=True)
-    csv = write_results(out / results_filename(method, pack.meta["dataset"], test["split"]), estimates)
-
-    def view(scene_id, im_id, im_targets, want_depth):
-        from .pack import test_depth
-
-        k, im = images[(scene_id, im_id)]
-        valid = _gt_valid(im["gts"], im["gt_info"], im_targets, visib_gt_min=-1.0)
-        return _ImageView(scene_id, im_id, im["gts"], np.asarray(im["K"], np.float64).reshape(3, 3), valid,
-                          im["width"], test_depth(pack, k) if want_depth else None)
-
-    from .data import symmetry_transformations
-
-    models = {}
-    for o in sorted({t["obj_id"] for t in test["targets"]}):
-        info = pack.models_info[o]
-        models[o] = _Model(info, pack.mesh(o), symmetry_transformations(pack.object_model(o), M.MAX_SYM_DISC_STEP),
-                           M.model_keypoints(info))
-    head = {"dataset": pack.meta["dataset"], "split": test["split"], "targets": test["targets_source"],
-            "image_width": test["image_width"]}
-    result = score_estimates(head, test["targets"], view, models, estimates, vsd, progress=progress)
-    result.update(method=method, boxes=test["boxes"], pack=str(pack.path))
+    csv = write_results(out / results_filename(method, pack.meta["dataset"], test.test["split"]), estimates)
+    result = test.score(estimates, vsd, progress)
+    result.update(method=method, boxes=test.test["boxes"], pack=str(pack.path))
     files = [str(c) for c in _checkpoint_files(checkpoint)]
     result["checkpoint"] = files[0] if len(files) == 1 else files
     mj, md = write_reports(result, out, pack.names)

@@ -176,6 +176,8 @@ class _Run:
     ctx: object                # losses.PoseLossContext
     ckpt_path: Path
     objects: dict | None = None   # names and models_info fingerprint stored in checkpoints (save_checkpoint)
+    ema: object = None            # torch.optim.swa_utils.AveragedModel of `model` (train.ema), or None
+    watch: object = None          # reflow6d.watch.Watch on rank 0: validation, best.pt, TensorBoard
 
 
 def _dataset(data_root, obj_specs, cfg: Config, pack=None):
@@ -244,10 +246,12 @@ def _write_run_config(out_dir: Path, cfg: Config) -> None:
 
 # ------------------------------------------------------------------------------------------------ checkpoints
 def save_checkpoint(path, model, cfg: Config, obj_ids, iteration, optimizer=None, scheduler=None,
-                    objects: dict | None = None, stream: DataStream | None = None) -> None:
+                    objects: dict | None = None, stream: DataStream | None = None, ema=None,
+                    extra: dict | None = None) -> None:
     """`objects`: reflow6d.infer.checkpoint_objects(dataset root, obj_ids), the object names and models_info
     fingerprint that `evaluate` / `predict` check a dataset against (None: not stored, the checkpoint cannot be
-    checked). `stream`: the training data's position and generators, for an exact --resume."""
+    checked). `stream`: the training data's position and generators, for an exact --resume. `ema`: the
+    AveragedModel of the weights (train.ema), resumed with them. `extra`: more keys (best.pt: its validation)."""
     import torch
 
     from .data import T_UNIT
@@ -261,6 +265,9 @@ def save_checkpoint(path, model, cfg: Config, obj_ids, iteration, optimizer=None
         state["scheduler"] = scheduler.state_dict()
     if stream is not None:
         state["data_stream"] = stream.state()
+    if ema is not None:
+        state["ema_state_dict"] = ema.state_dict()
+    state.update(extra or {})
     with io.atomic_target(path) as tmp:
         torch.save(state, tmp)
 
@@ -268,7 +275,8 @@ def save_checkpoint(path, model, cfg: Config, obj_ids, iteration, optimizer=None
 # keys a resumed run may change: how long, where and how fast it runs, and how the network was first initialised
 RESUME_MAY_CHANGE = {("train", "iterations"), ("train", "device"), ("train", "log_every"), ("train", "ckpt_every"),
                      ("train", "amp"), ("train", "channels_last"), ("data", "num_workers"), ("data", "cache"),
-                     ("model", "backbone_ckpt"), ("model", "pretrained")}
+                     ("model", "backbone_ckpt"), ("model", "pretrained"), ("train", "grad_share_every"),
+                     ("train", "val_every"), ("train", "val_data"), ("train", "val_targets"), ("train", "tensorboard")}
 
 
 def config_changes(trained: dict, now: dict) -> tuple[str, str] | None:
@@ -310,6 +318,8 @@ def _resume(run: _Run, csv_path: Path) -> int:
         run.sched.load_state_dict(st["scheduler"])
     if "data_stream" in st:    # checkpoints before it: the data restart from the first batch
         run.stream.restore(st["data_stream"])
+    if run.ema is not None and "ema_state_dict" in st:
+        run.ema.load_state_dict(st["ema_state_dict"])
     start = int(st["iteration"])
     if run.rank == 0 and csv_path.is_file():  # drop rows logged after the checkpoint (a killed run's tail)
         _truncate_log(csv_path, start)
@@ -406,6 +416,8 @@ def _step(run: _Run, batch: dict, iteration: int = 0) -> tuple[dict, dict, dict]
     terms["total"].backward()
     run.optim.step()
     run.sched.step()
+    if run.ema is not None:
+        run.ema.update_parameters(run.model)
     return out, terms, shares
 
 
@@ -428,10 +440,15 @@ def _loop(run: _Run, start: int, end: int, log: CsvLog, progress: bool) -> dict:
             if run.rank == 0 and (shares or done % tc.log_every == 0 or done in (total, start + 1)):
                 last = _log_row(run, done, out, batch, terms, t0) | shares
                 log.write(last)
+                if run.watch is not None:
+                    run.watch.logged(last, done)
                 bar.set_postfix(loss=f"{last['total']:.3f}", rot=f"{last['rot_err_deg']:.1f}")
+            if run.watch is not None and run.watch.due(done, total):
+                val = run.watch.validate(run.model, run.obj_ids, done, out, batch)
+                bar.set_postfix(loss=f"{last.get('total', 0):.3f}", val_AR=f"{100 * (val['AR'] or 0):.1f}")
             if run.rank == 0 and done % tc.ckpt_every == 0 and done < total:
                 save_checkpoint(run.ckpt_path, run.model, run.cfg, run.obj_ids, done, run.optim, run.sched,
-                                run.objects, run.stream)
+                                run.objects, run.stream, run.ema)
     return last
 
 
@@ -476,17 +493,25 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
     run = _build(data_root, obj_specs, cfg, device, rank, world, out_dir / "last.pt", pack)
     run.objects = pack.objects_record(run.obj_ids) if pack is not None else checkpoint_objects(data_root, run.obj_ids)
     csv_path = out_dir / "log.csv"
+    from .watch import make_ema
+
+    run.ema = make_ema(run.model, cfg.train.ema)
     start = _resume(run, csv_path) if resume and run.ckpt_path.is_file() else 0
     _wrap_distributed(run, world)
     if rank == 0:
         _write_run_config(out_dir, cfg)
+        run.watch = _watch(run, out_dir, start, pack, data_root)
     end = cfg.train.iterations if stop_at is None else min(stop_at, cfg.train.iterations)
-    with CsvLog(csv_path, append=resume) as log:
-        last = _loop(run, start, end, log, progress)
+    try:
+        with CsvLog(csv_path, append=resume) as log:
+            last = _loop(run, start, end, log, progress)
+    finally:
+        if run.watch is not None:
+            run.watch.close()
     final = max(start, end)
     if rank == 0:
         save_checkpoint(run.ckpt_path, run.model, cfg, run.obj_ids, final, run.optim, run.sched, run.objects,
-                        run.stream)
+                        run.stream, run.ema)
         if csv_path.is_file() and _have_module("matplotlib"):   # the learner machine has none: log.csv holds it
             from .plots import plot_training_log
 
@@ -496,6 +521,20 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
 
         dist.destroy_process_group()
     return {"iteration": final, "checkpoint": str(run.ckpt_path), "last": last}
+
+
+def _watch(run: _Run, out_dir: Path, start: int, pack, data_root):
+    """The run's Watch (validation when train.val_every, the EMA, TensorBoard)."""
+    from .watch import Validator, Watch, validation_pack
+
+    val_pack = validation_pack(run.cfg, pack, data_root)
+    validator = Validator(val_pack, run.cfg.train.val_targets, run.device) if val_pack is not None else None
+
+    def save_best(weights, iteration, row):
+        save_checkpoint(out_dir / "best.pt", weights, run.cfg, run.obj_ids, iteration, objects=run.objects,
+                        extra={"validation": row})
+
+    return Watch(out_dir, run.cfg, start, validator, run.ema, save_best)
 
 
 def plan_runs(data_root, obj_specs, out_dir, per_object: bool = False) -> list[tuple[list, Path]]:
