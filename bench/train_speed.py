@@ -29,6 +29,7 @@ from reflow6d.model import ReFlow6D
 from reflow6d.ranger import Ranger
 
 OUT = Path(__file__).resolve().parent / "results" / "train_speed.json"
+LOADER_OUT = Path(__file__).resolve().parent / "results" / "train_loader.json"
 
 
 class _Obj:
@@ -92,6 +93,62 @@ def bench_loader(cfg: Config, data_root, batch, n_batches):
     return statistics.median(times)
 
 
+# (name, --set overrides): the loader as it was (a fresh procedural background per sample, windows decoded every
+# time, no workers), then each change; both augmentation recipes
+LOADER_ROWS = [
+    ("before", ["data.bg_bank=0", "data.cache=false", "data.num_workers=0"]),
+    ("bank", ["data.bg_bank=512", "data.cache=false", "data.num_workers=0"]),
+    ("bank+cache", ["data.bg_bank=512", "data.cache=true", "data.num_workers=0"]),
+    ("bank+cache+1 worker", ["data.bg_bank=512", "data.cache=true", "data.num_workers=1"]),
+]
+AUGMENTATIONS = {"GDRNPP (colour 0.8, bg 0.5)": ["data.color_jitter=0.8", "data.bg_replace=0.5"],
+                 "authors' (none)": ["data.color_jitter=0", "data.bg_replace=0"]}
+
+
+def bench_loader_share(pack_path, sets, iters: int, warmup: int = 40) -> dict:
+    """Real training steps from a pack (reflow6d.train's loader, _step): median seconds waiting for a batch and
+    stepping, and the loader's share of the time (waiting / (waiting + stepping)). A worker's prefetch hides
+    its work: only the wait counts. `warmup` iterations first (the bank fills, workers start)."""
+    import tempfile
+
+    from reflow6d import train as T
+    from reflow6d.config import load_config
+    from reflow6d.pack import read_pack
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "reflow6d_cpu.yaml",
+                      sets + ["train.device=cpu", "train.grad_share_every=0", "train.tensorboard=false"])
+    with tempfile.TemporaryDirectory() as tmp:
+        run = T._build(pack_path, [], cfg, torch.device("cpu"), 0, 1, Path(tmp) / "last.pt", read_pack(pack_path))
+        stream, waits, steps = iter(run.stream), [], []
+        for i in range(warmup + iters):
+            t0 = time.perf_counter()
+            batch = next(stream)
+            t1 = time.perf_counter()
+            T._step(run, batch, i)
+            if i >= warmup:
+                waits.append(t1 - t0)
+                steps.append(time.perf_counter() - t1)
+    return {"wait_s": statistics.median(waits), "step_s": statistics.median(steps),
+            "loader_share": sum(waits) / (sum(waits) + sum(steps))}
+
+
+def loader_table(pack_path, iters: int, out) -> None:
+    rows = []
+    print(f"{'augmentation':28} {'loader':22} {'wait s':>7} {'step s':>7} {'share':>6}")
+    for aug, aug_sets in AUGMENTATIONS.items():
+        for name, sets in LOADER_ROWS:
+            r = bench_loader_share(pack_path, aug_sets + sets, iters)
+            rows.append({"augmentation": aug, "loader": name, "sets": aug_sets + sets, **r})
+            print(f"{aug:28} {name:22} {r['wait_s']:7.3f} {r['step_s']:7.3f} {100 * r['loader_share']:5.1f}%",
+                  flush=True)
+    io.write_json(out, {"pack": str(pack_path), "iterations": iters, "threads": torch.get_num_threads(),
+                        "cpu_count": os.cpu_count(), "platform": platform.platform(),
+                        "load_average_at_end": os.getloadavg(), "rows": rows,
+                        "note": "input 128, head 128, batch 8 (configs/reflow6d_cpu.yaml); medians after warm-up",
+                        "target": "loader share < 10 % of the step"})
+    print(f"wrote {out}")
+
+
 def bench_infer(cfg: Config, N, repeats):
     cfg.data.input_res = N
     pred = Predictor(ReFlow6D(cfg.model, N), cfg, [1])
@@ -108,8 +165,14 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--loader-pack", default=None,
+                    help="only the data loader's share of real training steps from this pack (reflow6d pack)")
+    ap.add_argument("--loader-iters", type=int, default=60)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    if a.loader_pack:
+        loader_table(a.loader_pack, a.loader_iters, LOADER_OUT)
+        return
     rows = []
     print(f"{'backbone':9} {'input':>5} {'head':>4} {'train it/s':>10} {'infer ms/crop':>13} {'(1 thread)':>10}")
     for backbone in ("resnet18", "resnet34"):

@@ -61,6 +61,7 @@ class DataConfig:
     color_jitter: float = 0.8     # probability of GDRNPP's colour sequence (COLOR_AUG_PROB)
     bg_replace: float = 0.5       # probability of replacing the background through the GT matte
     bg_folder: str = ""           # photos for backgrounds; empty = procedural
+    bg_bank: int = 512            # training backgrounds drawn from a bank of this many (8 orientations each); 0: fresh
     n_model_points: int = 3000
     cache: bool = False           # keep decoded frames in memory (small datasets, overfitting)
     num_workers: int = 0
@@ -197,7 +198,7 @@ FIELDS = {
     "data": {"split": _str(nonempty=True), "input_res": _input_res, "pad_scale": _float(0.0, lo_open=True),
              "dzi_scale": _float(0.0, 1.0, hi_open=True), "dzi_shift": _float(0.0),
              "bbox_type": _choice(BBOX_TYPES), "min_visib": _PROBABILITY,
-             "color_jitter": _PROBABILITY, "bg_replace": _PROBABILITY, "bg_folder": _str(),
+             "color_jitter": _PROBABILITY, "bg_replace": _PROBABILITY, "bg_folder": _str(), "bg_bank": _int(0),
              "n_model_points": _int(1), "cache": _bool, "num_workers": _int(0), "augment": _bool},
     "loss": {**{k: _WEIGHT for k in ("mask", "flow", "rho", "region", "xyz", "rot", "centroid", "z", "composite")},
              "no_composite": _bool, "max_sym_disc_step": _float(0.0, 1.0, lo_open=True)},

@@ -280,6 +280,30 @@ def check_files(instances: list[bop.Instance]) -> None:
                                         f"{', '.join(kinds)}); render the mattes with matting-render")
 
 
+class BackgroundBank:
+    """Training backgrounds (linear RGB, N x N) from `source` (matting_render.backgrounds.BackgroundSource) at the
+    cost of a look-up: `size` entries, entry k a pure function of k (drawn from its own generator on first use, so
+    a resumed run and every loader worker see the same bank), each drawn in one of its 8 flips and quarter turns.
+    A procedural texture costs about 20 ms at 128 px, most of a sample's loading time; size 0: a fresh background
+    from the sample's own generator every time (as before the bank)."""
+
+    def __init__(self, source, size: int):
+        self.source, self.size = source, size
+        self._entries: dict[tuple[int, int], np.ndarray] = {}
+
+    def linear(self, N: int, rng: np.random.Generator) -> np.ndarray:
+        if not self.size:
+            return self.source.linear(N, N, rng)
+        k, turn = int(rng.integers(self.size)), int(rng.integers(8))
+        if (k, N) not in self._entries:
+            self._entries[(k, N)] = self.source.linear(N, N, np.random.default_rng([BANK_SEED, k, N]))
+        img = np.rot90(self._entries[(k, N)], turn % 4)
+        return np.ascontiguousarray(img[:, ::-1] if turn >= 4 else img)
+
+
+BANK_SEED = 20261220      # the bank's own stream, apart from the augmentation's
+
+
 @dataclass
 class CropRecord:
     """What a training crop needs of its instance besides the frame."""
@@ -349,7 +373,7 @@ class CropDataset(torch.utils.data.Dataset):
         cfg, N = self.cfg, self.cfg.input_res
         M = crop_matrix(center, side, N)
         rgb = warp(fr["rgb"], M, N, nearest=False)
-        bg = self.backgrounds.linear(N, N, rng)
+        bg = self.backgrounds.linear(N, rng)
         if cfg.augment and rng.random() < cfg.bg_replace and screen:
             alpha = warp_soft(fr["mask"], center, side, N)
             invalid = np.minimum(warp_soft(fr["mask"] & ~fr["valid"], center, side, N), alpha)
@@ -373,7 +397,7 @@ class BOPMatteDataset(CropDataset):
         self.instances = load_instances(self.root, cfg.split, self.obj_ids, cfg.min_visib)
         check_files(self.instances)
         self.models = object_models(self.root, self.obj_ids, cfg.n_model_points, n_regions)
-        self.backgrounds = BackgroundSource(cfg.bg_folder or None)
+        self.backgrounds = BackgroundBank(BackgroundSource(cfg.bg_folder or None), cfg.bg_bank)
         self._cache: dict[int, dict] = {}
 
     def __len__(self):

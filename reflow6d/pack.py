@@ -241,6 +241,8 @@ class PackedDataset(CropDataset):
         """`cfg`: the run's DataConfig (its pack-bound keys checked by Pack.check_config)."""
         from matting_render.backgrounds import BackgroundSource
 
+        from .data import BackgroundBank
+
         self.pack, self.cfg, self.obj_ids = pack, cfg, list(obj_ids)
         self.mean, self.std = (np.asarray(v, np.float32) for v in normalisation)
         self.models = {o: pack.object_model(o) for o in self.obj_ids}
@@ -248,7 +250,8 @@ class PackedDataset(CropDataset):
         self.rows = [i for i in range(len(rows)) if int(rows[i, 0]) in self.obj_ids]
         if not self.rows:
             raise InputError(pack.path, f"no training instances of objects {self.obj_ids}")
-        self.backgrounds = BackgroundSource(cfg.bg_folder or None)
+        self.backgrounds = BackgroundBank(BackgroundSource(cfg.bg_folder or None), cfg.bg_bank)
+        self._frames: dict[int, dict] = {}
         self._pixel_ends = ends_of(rows[:, _SLICES["shape"]].prod(1))
 
     def __len__(self):
@@ -258,6 +261,15 @@ class PackedDataset(CropDataset):
         return row_record(self.pack["train_records"][self.rows[i]])[0]
 
     def load_frame(self, i: int) -> dict:
+        """The i-th training window, decoded (kept decoded with data.cache: a few hundred KB per instance)."""
+        if i in self._frames:
+            return self._frames[i]
+        fr = self._decode_frame(i)
+        if self.cfg.cache:
+            self._frames[i] = fr
+        return fr
+
+    def _decode_frame(self, i: int) -> dict:
         from matting_render.io import to_unit_float
 
         p, j = self.pack, self.rows[i]

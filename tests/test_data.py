@@ -117,6 +117,22 @@ def test_pose_targets_match_the_maps_on_jittered_crops(fixture_root):
     assert len(sides) == len(ds)        # the crops were jittered
 
 
+def test_background_bank_entries_are_pure_functions_of_their_index():
+    from matting_render.backgrounds import BackgroundSource
+
+    a, b = D.BackgroundBank(BackgroundSource(), 4), D.BackgroundBank(BackgroundSource(), 4)
+    draws_a = [a.linear(32, np.random.default_rng(s)) for s in range(40)]
+    b.linear(32, np.random.default_rng(99))          # another history: the same entries
+    draws_b = [b.linear(32, np.random.default_rng(s)) for s in range(40)]
+    assert all(np.array_equal(x, y) for x, y in zip(draws_a, draws_b))
+    assert len(a._entries) == 4 and all(x.shape == (32, 32, 3) and x.flags.c_contiguous for x in draws_a)
+    distinct = {x.tobytes() for x in draws_a}
+    assert 8 < len(distinct) <= 32                     # 4 entries x 8 orientations
+    fresh = D.BackgroundBank(BackgroundSource(), 0)
+    rng1, rng2 = np.random.default_rng(5), np.random.default_rng(5)
+    assert np.array_equal(fresh.linear(32, rng1), BackgroundSource().linear(32, 32, rng2))
+
+
 def test_augmented_sample_changes_background_but_not_targets(fixture_root):
     torch.manual_seed(0)
     cfg = D.DataConfig(input_res=64, augment=True, bg_replace=1.0, color_jitter=0.0, dzi_scale=0, dzi_shift=0)
