@@ -29,8 +29,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from matting_render.decode import decode  # noqa: E402
-from matting_render.graycode import CodeSpace, frame_plan, manifest, pattern_1d  # noqa: E402
+from matting_render.matte.decode import decode  # noqa: E402
+from matting_render.matte.graycode import CodeSpace, frame_plan, manifest, pattern_1d  # noqa: E402
 
 W, H = 160, 120
 SS = 3   # samples per pixel and axis (odd: the centre sample sits on the pixel centre)

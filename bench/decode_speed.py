@@ -36,9 +36,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from matting_render import decode as after  # noqa: E402
-from matting_render.graycode import CodeSpace, manifest, pattern_1d  # noqa: E402
 from matting_render.io import write_gray_exr, write_json  # noqa: E402
+from matting_render.matte import decode as after  # noqa: E402
+from matting_render.matte.graycode import CodeSpace, manifest, pattern_1d  # noqa: E402
 
 BEFORE = "e92ef51"   # the last commit before the one-pass decoder
 CASES = [  # name, width, height, subpixel, margin, packed, (blur px, noise) or None
@@ -57,6 +57,9 @@ def before_decoder() -> types.ModuleType:
     """matting_render/decode.py as committed at BEFORE, imported beside the current one (its helpers are today's)."""
     src = subprocess.run(["git", "show", f"{BEFORE}:matting_render/decode.py"], cwd=REPO, capture_output=True,
                          text=True, check=True).stdout
+    for old, new in (("errors", "errors"), ("io", "io"), ("graycode", "matte.graycode"),
+                     ("manifest", "matte.manifest"), ("flowviz", "matte.flowviz")):   # its modules' places today
+        src = src.replace(f"from .{old} import", f"from matting_render.{new} import")
     mod = types.ModuleType("matting_render._decode_before")
     mod.__package__ = "matting_render"
     sys.modules[mod.__name__] = mod

@@ -33,12 +33,12 @@ sys.path.insert(0, str(REPO))
 
 from render_matte import POSE_T, SCREEN, SPHERE_R, TILT, H, K, W  # noqa: E402
 
-from matting_render.decode import decode_folder  # noqa: E402
-from matting_render.devices import DEVICE_CHOICES, DEVICE_SETTINGS, choose_device  # noqa: E402
+from matting_render.dataset.models import centre, procedural  # noqa: E402
 from matting_render.errors import InputError  # noqa: E402
-from matting_render.models import centre, procedural  # noqa: E402
-from matting_render.recipe import MatteRecipe  # noqa: E402
-from matting_render.render import MatteView, render_calibration  # noqa: E402
+from matting_render.matte.decode import decode_folder  # noqa: E402
+from matting_render.matte.recipe import MatteRecipe  # noqa: E402
+from matting_render.render.devices import DEVICE_CHOICES, DEVICE_SETTINGS, choose_device  # noqa: E402
+from matting_render.render.jobs import MatteView, render_calibration  # noqa: E402
 
 FLOW_EPS = 1e-4           # px: "the same flow" (float32 round-off of flows of up to a few hundred px)
 # Limits per view: the flow and the mask the same; rho no further from the CPU's than the CPU's own sample noise

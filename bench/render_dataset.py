@@ -24,9 +24,9 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from matting_render.config import load_config  # noqa: E402
-from matting_render.dataset import render_dataset  # noqa: E402
-from matting_render.devices import DEVICE_CHOICES, choose_device_or_exit  # noqa: E402
+from matting_render.dataset.writer import render_dataset  # noqa: E402
 from matting_render.io import write_json  # noqa: E402
+from matting_render.render.devices import DEVICE_CHOICES, choose_device_or_exit  # noqa: E402
 
 # Before issue 13: one render per calibration frame, rho from the Glass BSDF alone at the configs' 32 samples.
 # Tabletop before issue 14's speed work: 32 RGB samples, the high-quality denoiser.

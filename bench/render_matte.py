@@ -31,15 +31,16 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from matting_render.analytic import sphere_refraction, sphere_rho  # noqa: E402
-from matting_render.baseline import decode_fixed_threshold  # noqa: E402
-from matting_render.decode import decode_folder, read_frame  # noqa: E402
-from matting_render.devices import DEVICE_CHOICES, choose_device_or_exit  # noqa: E402
-from matting_render.graycode import CodeSpace  # noqa: E402
+from matting_render.crosscheck.analytic import sphere_refraction, sphere_rho  # noqa: E402
+from matting_render.dataset.models import centre, procedural  # noqa: E402
 from matting_render.io import read_json  # noqa: E402
-from matting_render.models import centre, procedural  # noqa: E402
-from matting_render.recipe import MatteRecipe  # noqa: E402
-from matting_render.render import MatteView, render_calibration  # noqa: E402
+from matting_render.matte.baseline import decode_fixed_threshold  # noqa: E402
+from matting_render.matte.decode import decode_folder  # noqa: E402
+from matting_render.matte.frames import read_frame  # noqa: E402
+from matting_render.matte.graycode import CodeSpace  # noqa: E402
+from matting_render.matte.recipe import MatteRecipe  # noqa: E402
+from matting_render.render.devices import DEVICE_CHOICES, choose_device_or_exit  # noqa: E402
+from matting_render.render.jobs import MatteView, render_calibration  # noqa: E402
 
 W, H = 640, 480
 K = [[568.0, 0, 320.0], [0, 568.0, 240.0], [0, 0, 1]]

@@ -20,13 +20,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from matting_render import models as mdl  # noqa: E402
 from matting_render.backgrounds import linear_to_srgb  # noqa: E402
 from matting_render.config import load_config  # noqa: E402
-from matting_render.dataset import Renderer  # noqa: E402
+from matting_render.dataset import models as mdl  # noqa: E402
+from matting_render.dataset.work import Task  # noqa: E402
+from matting_render.dataset.writer import Renderer  # noqa: E402
 from matting_render.io import write_json  # noqa: E402
-from matting_render.render import run_blender_script  # noqa: E402
-from matting_render.work import Task  # noqa: E402
+from matting_render.render.jobs import run_blender_script  # noqa: E402
 
 RECIPES = [(32, True, "high"), (16, True, "high"), (8, False, "high"), (16, True, "fast"), (8, True, "fast"),
            (4, True, "fast")]

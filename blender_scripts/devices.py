@@ -1,4 +1,4 @@
-"""The GPUs Cycles sees, per back end (run by matting_render.devices.available_devices as a subprocess).
+"""The GPUs Cycles sees, per back end (run by matting_render.render.devices.available_devices as a subprocess).
 
 Job: {} (threads, device and result_path as every job). Result: {"cuda": [names], "optix": [names], "compiled":
 [back ends built into this bpy], "blender": version}. Only the device query: no scene, no render.

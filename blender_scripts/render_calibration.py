@@ -1,7 +1,7 @@
-"""Gray-code calibration renders inside Blender (run by matting_render.render as a subprocess).
+"""Gray-code calibration renders inside Blender (run by matting_render.render.jobs as a subprocess).
 
 Job: {"views": [MatteView as dict, ...], "threads": N, "device": D}, each view rebuilt into a
-`matting_render.render.MatteView`. Per view it writes a frame folder (docs/FORMATS.md): code frames rendered with a
+`matting_render.render.jobs.MatteView`. Per view it writes a frame folder (docs/FORMATS.md): code frames rendered with a
 refraction-only BSDF at 1 sample (one exact ray per pixel centre), white and black frames, the silhouette from the
 object-index pass, and the rho frame: a Glass BSDF in front of a white screen at many samples (Cycles' adaptive
 sampling stops converged pixels).
@@ -23,12 +23,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import bcommon as bc  # noqa: E402
 import bpy  # noqa: E402
+import bscreen  # noqa: E402
 import numpy as np  # noqa: E402
 
-from matting_render.graycode import CodeSpace, frame_plan, manifest  # noqa: E402
 from matting_render.io import write_gray_exr, write_json, write_rgb_exr  # noqa: E402
-from matting_render.recipe import RHO_MIN_SAMPLES  # noqa: E402
-from matting_render.render import MatteView, from_dict  # noqa: E402
+from matting_render.matte.graycode import CodeSpace, frame_plan, manifest  # noqa: E402
+from matting_render.matte.recipe import RHO_MIN_SAMPLES  # noqa: E402
+from matting_render.render.jobs import MatteView, from_dict  # noqa: E402
 
 # Ground truth: every path runs to max_bounces (no Russian roulette), see bcommon.setup_cycles.
 BOUNCE_SETTINGS = ("max_bounces", "transmission_bounces", "glossy_bounces", "transparent_max_bounces",
@@ -42,8 +43,8 @@ class Stage:
         self.scene = bc.reset_scene()
         bc.setup_cycles(self.scene, samples=1, **hw)
         bc.enable_passes(self.scene, object_index=True)
-        self.screen = bc.Screen(self.scene)
-        self.stack = bc.ScreenStack(self.scene)
+        self.screen = bscreen.Screen(self.scene)
+        self.stack = bscreen.ScreenStack(self.scene)
         self.cam = None
         self.meshes: dict = {}      # (mesh_path, crease_deg) -> (object, normals.ShadingMesh)
         self.materials: dict = {}   # (ior, roughness, code_bsdf) -> material

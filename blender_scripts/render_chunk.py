@@ -1,4 +1,4 @@
-"""A dataset chunk in one Blender process (run by matting_render.render.render_chunk): the scene images of
+"""A dataset chunk in one Blender process (run by matting_render.render.jobs.render_chunk): the scene images of
 render_scene.py, then the calibration views of render_calibration.py.
 
 Job: {"images": [SceneImage as dict, ...], "views": [MatteView as dict, ...], "threads": N, "device": D}. One

@@ -1,7 +1,7 @@
-"""Per-image dataset renders inside Blender (run by matting_render.dataset as a subprocess).
+"""Per-image dataset renders inside Blender (run by matting_render.dataset.writer as a subprocess).
 
 Job: {"images": [SceneImage as dict, ...], "threads": N, "device": D}, each image rebuilt into a
-`matting_render.render.SceneImage`; per image it writes `out_dir/raw.npz` with
+`matting_render.render.jobs.SceneImage`; per image it writes `out_dir/raw.npz` with
   rgb       HxWx3 float32, linear: the glass objects (Glass BSDF) and distractors in front of the background
             screen, random point lights and world colour, `rgb_samples` samples, optional denoising;
   index     HxW int16: object pass index of the first surface hit (0 screen / nothing, k+1 instance k,
@@ -26,11 +26,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import bcommon as bc  # noqa: E402
 import bpy  # noqa: E402
+import bscreen  # noqa: E402
 import numpy as np  # noqa: E402
 
-from matting_render.graycode import CodeSpace  # noqa: E402
-from matting_render.normals import read_shading_mesh, shading_mesh  # noqa: E402
-from matting_render.render import SceneImage, from_dict  # noqa: E402
+from matting_render.matte.graycode import CodeSpace  # noqa: E402
+from matting_render.render.jobs import SceneImage, from_dict  # noqa: E402
+from matting_render.render.normals import read_shading_mesh, shading_mesh  # noqa: E402
 from matting_render.scenes.records import distractor_mesh  # noqa: E402
 
 DISTRACTOR_INDEX = 1000
@@ -109,7 +110,7 @@ def background_values(path):
 
 def show_background(scene, img: SceneImage, cache):
     """The background image on the (cached) screen, the world colour and the image's lights; returns the lights."""
-    screen = cache.get("screen") or bc.Screen(scene)
+    screen = cache.get("screen") or bscreen.Screen(scene)
     cache["screen"] = screen
     bc.set_hidden(screen.obj, False)     # a tabletop image of the chunk hid it
     screen.obj.pass_index = 0
@@ -270,7 +271,7 @@ def add_bodies(scene, img: SceneImage, cache):
         boxes.append(project_box(img.K, inst.R, inst.t, tm.vertices))
     for j, d in enumerate(img.distractors):
         tm = distractor_mesh(d)
-        if d.kind == "mesh":     # smooth within 30 deg creases, as the glass (matting_render.normals)
+        if d.kind == "mesh":     # smooth within 30 deg creases, as the glass (matting_render.render.normals)
             sm = shading_mesh(tm.vertices, tm.faces)
             obj = bc.mesh_object(scene, f"distractor_{j}", sm.vertices, sm.faces, sm.normals)
         else:

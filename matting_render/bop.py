@@ -13,7 +13,7 @@ import numpy as np
 
 from . import io
 from .errors import InputError
-from .matte_files import Matte, read_matte_exrs
+from .matte.files import Matte, read_matte_exrs
 
 DEPTH_SCALE = 0.1          # mm per depth PNG unit of the datasets this project writes (docs/FORMATS.md)
 SCENE_JSONS = ("scene_gt", "scene_gt_info", "scene_camera", "scene_rfa")

@@ -8,19 +8,20 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .annotate import REPORT, Options, annotate_dataset, summarize, summary_table
-from .composite import composite, dataset_instances, load_background, validate
 from .config import RenderConfig, load_config
-from .crosscheck import DEFAULT_THRESHOLDS, RHO_OUTLIER_Z, crosscheck_dataset, report_table
-from .dataset import render_dataset
-from .decode import DecodeOptions, decode_folder
-from .devices import DEVICE_CHOICES, DEVICE_HELP
-from .graycode import CodeSpace, write_pattern_set
-from .matte_files import write_matte
-from .mitsuba_setup import AUTO_VARIANTS
-from .recipe import RHO_ESTIMATORS, MatteRecipe
-from .render import DEFAULT_WORKERS
-from .viz import PANELS, contact_sheet
+from .crosscheck.compare import DEFAULT_THRESHOLDS, RHO_OUTLIER_Z, crosscheck_dataset, report_table
+from .crosscheck.mitsuba_setup import AUTO_VARIANTS
+from .dataset.annotate import REPORT, Options, annotate_dataset
+from .dataset.annotate_records import summarize, summary_table
+from .dataset.writer import render_dataset
+from .matte.decode import DecodeOptions, decode_folder
+from .matte.files import write_matte
+from .matte.graycode import CodeSpace, write_pattern_set
+from .matte.recipe import RHO_ESTIMATORS, MatteRecipe
+from .render.devices import DEVICE_CHOICES, DEVICE_HELP
+from .render.jobs import DEFAULT_WORKERS
+from .tools.composite import composite, dataset_instances, load_background, validate
+from .tools.viz import PANELS, contact_sheet
 
 
 @click.command("patterns")

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError
-from .normals import CREASE_DEG
-from .recipe import RHO_ESTIMATORS, MatteRecipe
+from .matte.recipe import RHO_ESTIMATORS, MatteRecipe
+from .render.normals import CREASE_DEG
 from .validation import boolean, check_keys, choice, err, number, number_range, read_yaml, section, string
 
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}

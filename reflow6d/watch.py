@@ -119,7 +119,7 @@ class TensorBoardLog:
         """Predicted and GT mask, rho and flow (the colour wheel, matting_render.flowviz) of the first n crops."""
         if self.writer is None:
             return
-        from matting_render.flowviz import flow_to_color
+        from matting_render.matte.flowviz import flow_to_color
 
         for key in ("mask", "rho"):
             if key in out:

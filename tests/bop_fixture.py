@@ -68,8 +68,8 @@ def write_fixture(root, n_images: int = 8, width: int = 128, height: int = 96, s
                   split: str = "train_pbr", n_objects: int = 1) -> Path:
     """Write DATASET root with `n_images` views (one instance each, objects cycling) and return its path."""
     from matting_render.backgrounds import linear_to_srgb, procedural_background_srgb, srgb_to_linear
-    from matting_render.composite import composite
     from matting_render.geometry import random_rotations
+    from matting_render.tools.composite import composite
 
     root = Path(root)
     rng = np.random.default_rng(seed)

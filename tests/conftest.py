@@ -13,9 +13,11 @@ MARKERS = {
     "cluster": "submits jobs to a real local SLURM (make test-cluster; make test leaves it out)",
 }
 GUARDED = {  # marker -> (module, function) that does the expensive work in this process
-    "blender": [("matting_render.render", "run_blender_script")],
-    "mitsuba": [("matting_render.mitsuba_render", "trace_refraction"), ("matting_render.mitsuba_render", "render_rho"),
-                ("matting_render.crosscheck", "trace_refraction"), ("matting_render.crosscheck", "render_rho")],
+    "blender": [("matting_render.render.jobs", "run_blender_script")],
+    "mitsuba": [("matting_render.crosscheck.mitsuba_render", "trace_refraction"),
+                ("matting_render.crosscheck.mitsuba_render", "render_rho"),
+                ("matting_render.crosscheck.compare", "trace_refraction"),
+                ("matting_render.crosscheck.compare", "render_rho")],
 }
 
 

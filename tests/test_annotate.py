@@ -24,8 +24,8 @@ import yaml
 from click.testing import CliRunner
 from test_reliability import SMALL_NET, assert_refused
 
-from matting_render.analytic import sphere_refraction
 from matting_render.cli import main
+from matting_render.crosscheck.analytic import sphere_refraction
 from matting_render.io import read_exr, read_flow_exr
 
 REPO = Path(__file__).resolve().parent.parent
@@ -149,7 +149,7 @@ POSES = [   # per image: its K and (obj_id, R, t) of the sphere and the wedge
 
 
 def models_info(mesh) -> dict:
-    from matting_render.models import diameter
+    from matting_render.dataset.models import diameter
 
     lo, hi = mesh.bounds
     return {"diameter": diameter(mesh.vertices), **{f"min_{a}": float(lo[i]) for i, a in enumerate("xyz")},

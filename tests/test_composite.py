@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from matting_render.composite import composite, psnr, ssim
+from matting_render.tools.composite import composite, psnr, ssim
 from reflow6d.losses import composite_torch
 
 

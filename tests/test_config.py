@@ -143,7 +143,7 @@ def test_resume_accepts_keys_added_later_at_their_defaults(tmp_path):
     another value for a key is refused, naming the config."""
     import json
 
-    from matting_render.dataset import _prepare
+    from matting_render.dataset.writer import _prepare
 
     cfg = load_config(CONFIGS / "demo.yaml")
     out = tmp_path / "ds"
@@ -168,11 +168,11 @@ def test_one_matte_recipe_for_render_annotate_and_the_blender_job():
 
     from click.testing import CliRunner
 
-    from matting_render.annotate import Options
     from matting_render.cli import main
     from matting_render.config import RenderConfig
-    from matting_render.recipe import MatteRecipe
-    from matting_render.render import MatteView
+    from matting_render.dataset.annotate import Options
+    from matting_render.matte.recipe import MatteRecipe
+    from matting_render.render.jobs import MatteView
 
     cfg = load_config(CONFIGS / "demo.yaml")
     assert cfg.render.matte == MatteRecipe(rho_samples=1024, code_margin=32)

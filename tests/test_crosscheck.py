@@ -15,17 +15,17 @@ import yaml
 from click.testing import CliRunner
 
 from matting_render import io
-from matting_render.analytic import sphere_refraction
 from matting_render.cli import main
-from matting_render.crosscheck import (
+from matting_render.crosscheck.analytic import sphere_refraction
+from matting_render.crosscheck.compare import (
     DEFAULT_THRESHOLDS,
     RhoSums,
     bias_core,
     rho_noise_sigma,
     threshold_failures,
 )
-from matting_render.mitsuba_render import render_rho, trace_refraction
-from matting_render.mitsuba_setup import find_libllvm, select_variant
+from matting_render.crosscheck.mitsuba_render import render_rho, trace_refraction
+from matting_render.crosscheck.mitsuba_setup import find_libllvm, select_variant
 
 W, H = 64, 48
 K = np.array([[110.0, 0.0, 31.3], [0.0, 110.0, 23.6], [0.0, 0.0, 1.0]])

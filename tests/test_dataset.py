@@ -204,8 +204,8 @@ def test_truncated_object_counts_its_whole_silhouette(cu):
     plate facing the camera, centred at column cu of a 64x48 image, edges between pixel centres."""
     import trimesh
 
+    from matting_render.dataset.instance_files import amodal_extent
     from matting_render.depth_render import render_depth
-    from matting_render.instance_files import amodal_extent
 
     K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
     plate = trimesh.creation.box(extents=[200, 200, 1])      # 40 px at 500 mm
@@ -221,9 +221,9 @@ def test_scene_json_rebuild_waits_for_a_shard_holding_the_lock(tmp_path):
     """Two shards finishing together: the rebuild that waits for the lock sees the record the other shard wrote
     meanwhile, so the scene JSONs that land last are complete."""
     from matting_render.config import load_config
-    from matting_render.dataset import write_scene_jsons
+    from matting_render.dataset.work import Task, part_path, scene_json_lock
+    from matting_render.dataset.writer import write_scene_jsons
     from matting_render.io import write_json
-    from matting_render.work import Task, part_path, scene_json_lock
 
     cfg = load_config(REPO / "configs" / "demo.yaml")
 
@@ -272,8 +272,8 @@ def test_validate_matte_explains_refraction(dataset, tmp_path):
     (real refraction), inside the object's box. On a white screen only rho and the mask matter: near exact. On a
     smooth photo-like image the single-flow model (TOM-Net's equation) misplaces the light of paths with internal
     reflections (about 15 % of it for a mug), which bounds the PSNR."""
-    from matting_render.composite import validate
     from matting_render.io import write_png
+    from matting_render.tools.composite import validate
 
     write_png(tmp_path / "white.png", np.full((96, 128, 3), 255, np.uint8))
     rows = validate(dataset[1], tmp_path / "white.png", max_instances=2, rho_samples=512)

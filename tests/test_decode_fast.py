@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from test_graycode import degrade, synth_frames
 
-from matting_render import decode as dec
-from matting_render.graycode import CodeSpace
+from matting_render.matte import decode as dec
+from matting_render.matte.graycode import CodeSpace
 
 
 def same(a, b) -> bool:

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from matting_render import devices, mitsuba_setup
+from matting_render.crosscheck import mitsuba_setup
 from matting_render.errors import InputError
-from matting_render.matte_files import Matte
+from matting_render.matte.files import Matte
+from matting_render.render import devices
 
 REPO = Path(__file__).resolve().parent.parent
 GPU = {"cuda": ["Fake RTX"], "optix": ["Fake RTX"]}
@@ -57,7 +58,7 @@ def test_choose_device_says_why(monkeypatch, capsys, no_cache):
 
 
 def test_choose_device_probes_cycles_once(monkeypatch, capsys, no_cache):
-    from matting_render import render
+    from matting_render.render import jobs as render
 
     calls = []
     monkeypatch.setattr(devices, "nvidia_driver_present", lambda: True)
@@ -73,7 +74,7 @@ def test_choose_device_probes_cycles_once(monkeypatch, capsys, no_cache):
 
 
 def test_a_failing_probe_means_the_cpu(monkeypatch, no_cache):
-    from matting_render import render
+    from matting_render.render import jobs as render
 
     def crash(script, job):
         raise InputError("blender_scripts/devices.py", "Blender failed (exit -11): Segmentation fault")
@@ -173,7 +174,7 @@ def test_device_check_fails_other_flow_masks_and_rho(check):
 # ------------------------------------------------------------------------------------------- inside Blender
 @pytest.mark.blender
 def test_cycles_probe_lists_devices():
-    from matting_render.render import run_blender_script
+    from matting_render.render.jobs import run_blender_script
 
     found = run_blender_script("devices.py", {})
     assert {"CUDA", "OPTIX"} <= set(found["compiled"])      # the pip wheel has the GPU back ends built in
@@ -187,7 +188,7 @@ def test_blender_refuses_a_missing_gpu_before_rendering(tmp_path):
     """What the CLI's check would let through (a stale probe, a job by hand) stops in bcommon.apply_device."""
     import trimesh
 
-    from matting_render.render import MatteView, render_calibration
+    from matting_render.render.jobs import MatteView, render_calibration
 
     trimesh.creation.icosphere(radius=20.0).export(tmp_path / "ball.ply")
     view = MatteView(mesh_path=str(tmp_path / "ball.ply"), R=np.eye(3).tolist(), t=[0.0, 0.0, 300.0],

@@ -1,7 +1,7 @@
 """Flow pictures: the Middlebury colour wheel's colours, white for zero flow, black for invalid, the legend."""
 import numpy as np
 
-from matting_render.flowviz import colorwheel, flow_to_color, wheel_legend
+from matting_render.matte.flowviz import colorwheel, flow_to_color, wheel_legend
 
 
 def _colour(u, v, max_flow=1.0):

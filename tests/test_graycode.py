@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from matting_render.baseline import decode_fixed_threshold
 from matting_render.cli import main
-from matting_render.decode import DecodeOptions, decode, decode_folder
-from matting_render.graycode import CodeSpace, frame_plan, gray_decode, gray_encode, manifest, pattern_1d
+from matting_render.matte.baseline import decode_fixed_threshold
+from matting_render.matte.decode import DecodeOptions, decode, decode_folder
+from matting_render.matte.graycode import CodeSpace, frame_plan, gray_decode, gray_encode, manifest, pattern_1d
 
 
 def synth_frames(cs: CodeSpace, packed: bool, flow=None, roi=None, inverse=True):
@@ -279,7 +279,7 @@ def test_reference_that_is_not_one_homography_is_refused(tmp_path):
 def test_reference_fit_accepts_coarse_texels():
     """4 px texels (a coarse pattern on a big monitor): RANSAC's inlier distance grows with the texel size, so the
     fit holds and the object-free capture decodes to zero flow within the quantisation of the texels."""
-    from matting_render.decode import fit_screen_map
+    from matting_render.matte.decode import fit_screen_map
     cs = CodeSpace(24, 18)
     H_true = np.array([[4.0, 0.2, 0.3], [-0.1, 4.0, 0.6], [0, 0, 1.0]])
     man, frames = photo_frames(cs, H_true, (92, 70))
@@ -394,7 +394,7 @@ def test_captures_in_a_frame_folder(tmp_path):
 def test_clean_frames_have_zero_noise_and_decode_as_before():
     """Exact frames: the noise estimate is 0 (not NaN), so the contrast floor alone decides and flow that jumps
     anywhere (random landing points) stays valid: the neighbourhood check only second-guesses noisy bits."""
-    from matting_render.decode import bit_noise
+    from matting_render.matte.decode import bit_noise
     cs = CodeSpace(40, 30, margin=4)
     rng = np.random.default_rng(3)
     v, u = np.mgrid[0:30, 0:40]

@@ -7,8 +7,8 @@ import pytest
 import trimesh
 import yaml
 
-from matting_render import models
 from matting_render.config import load_config, parse_config
+from matting_render.dataset import models
 from matting_render.errors import InputError
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"

@@ -11,11 +11,12 @@ import pytest
 import trimesh
 import yaml
 
-from matting_render import models, normals
-from matting_render.analytic import box_refraction, cylinder_refraction, plate_flow, plate_shift
 from matting_render.config import parse_config
+from matting_render.crosscheck.analytic import box_refraction, cylinder_refraction, plate_flow, plate_shift
+from matting_render.dataset import models
 from matting_render.errors import InputError
-from matting_render.normals import read_shading_mesh, shading_mesh
+from matting_render.render import normals
+from matting_render.render.normals import read_shading_mesh, shading_mesh
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -290,9 +291,9 @@ def meshes(tmp_path_factory):
 @pytest.fixture(scope="module")
 def blender_mattes(meshes, tmp_path_factory):
     """Both rendered in one Blender process; (mattes, what it printed on stderr)."""
-    from matting_render.decode import decode_folder
-    from matting_render.recipe import MatteRecipe
-    from matting_render.render import MatteView, render_calibration
+    from matting_render.matte.decode import decode_folder
+    from matting_render.matte.recipe import MatteRecipe
+    from matting_render.render.jobs import MatteView, render_calibration
 
     root = tmp_path_factory.mktemp("frames")
     views = [MatteView(mesh_path=str(p), R=R.tolist(), t=T, K=K.tolist(), width=W, height=H,
@@ -345,7 +346,7 @@ def test_cylinder_with_sharp_caps_matches_exact_refraction(blender_mattes, meshe
 @pytest.mark.mitsuba
 @pytest.mark.parametrize("name", ["plate", "cyl"])
 def test_mitsuba_traces_the_same_surface(meshes, name):
-    from matting_render.mitsuba_render import trace_refraction
+    from matting_render.crosscheck.mitsuba_render import trace_refraction
 
     path, R = meshes[name]
     flow, valid, mask = trace_refraction(path, R, T, K, W, H, SCREEN, IOR, margin_px=MARGIN, tir_reflects=False)
@@ -361,8 +362,8 @@ def test_mitsuba_traces_the_same_surface(meshes, name):
 @pytest.mark.parametrize("name", ["plate", "cyl"])
 def test_crosscheck_passes(blender_mattes, meshes, name):
     """crosscheck's comparison and thresholds (flow, mask, rho against its noise) on each Blender matte."""
-    from matting_render.crosscheck import DEFAULT_THRESHOLDS, compare_instance, threshold_failures
-    from matting_render.mitsuba_render import render_rho, trace_refraction
+    from matting_render.crosscheck.compare import DEFAULT_THRESHOLDS, compare_instance, threshold_failures
+    from matting_render.crosscheck.mitsuba_render import render_rho, trace_refraction
 
     matte = blender_mattes[0][name]
     path, R = meshes[name]

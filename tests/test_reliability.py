@@ -82,7 +82,7 @@ def test_impossible_scene_constraints_are_refused_before_anything_is_written(tmp
 
 
 def test_models_dir_files_named_like_the_objects_are_used_and_broken_ones_refused(tmp_path):
-    from matting_render.models import procedural
+    from matting_render.dataset.models import procedural
 
     models = tmp_path / "cad"
     models.mkdir()

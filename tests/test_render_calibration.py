@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from matting_render.analytic import sphere_refraction, sphere_rho
-from matting_render.decode import decode_folder
+from matting_render.crosscheck.analytic import sphere_refraction, sphere_rho
 from matting_render.errors import InputError
-from matting_render.graycode import CodeSpace
-from matting_render.recipe import MatteRecipe
-from matting_render.render import (
+from matting_render.matte.decode import decode_folder
+from matting_render.matte.graycode import CodeSpace
+from matting_render.matte.recipe import MatteRecipe
+from matting_render.render.jobs import (
     MatteView,
     SceneImage,
     SceneObject,

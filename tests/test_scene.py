@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from matting_render import models
 from matting_render.config import load_config
+from matting_render.dataset import models
 from matting_render.geometry import project
 from matting_render.scenes.common import model_geom, visible_fraction
 from matting_render.scenes.screen import sample_scene

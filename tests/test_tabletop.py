@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from matting_render.dataset.models import centre, procedural
 from matting_render.errors import InputError
 from matting_render.geometry import project_posed
-from matting_render.models import centre, procedural
 from matting_render.scenes.tabletop import camera_on_shell, drop_poses, posed_vertices, sample_camera, settle
 
 TABLE_HALF = 400.0
@@ -118,8 +118,8 @@ def test_tabletop_image_masks_visibility_and_the_unoccluded_matte(tmp_path):
     matte (rendered alone in the calibration setup) are the whole silhouette."""
     import dataclasses
 
-    from matting_render.decode import decode_folder
-    from matting_render.render import MatteView, SceneImage, SceneObject, render_calibration, run_blender_script
+    from matting_render.matte.decode import decode_folder
+    from matting_render.render.jobs import MatteView, SceneImage, SceneObject, render_calibration, run_blender_script
     from matting_render.scenes.records import AreaLight, Tabletop
 
     W, H, K = 160, 120, [[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]]
@@ -176,7 +176,7 @@ def test_tabletop_assets_photo_table_environment_map_mesh_distractor_and_walls(t
     import dataclasses
 
     from matting_render.depth_render import mesh_arrays, render_depth
-    from matting_render.render import SceneImage, run_blender_script
+    from matting_render.render.jobs import SceneImage, run_blender_script
     from matting_render.scenes.records import AreaLight, Distractor, Tabletop, distractor_mesh
 
     assets = _assets(tmp_path / "assets")

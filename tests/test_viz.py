@@ -5,7 +5,7 @@ from click.testing import CliRunner
 
 from matting_render import bop
 from matting_render.commands import viz_cmd
-from matting_render.viz import PANELS, contact_sheet, crop_box, instance_panels
+from matting_render.tools.viz import PANELS, contact_sheet, crop_box, instance_panels
 
 
 def test_crop_box_is_square_padded_and_clipped():

@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bop
-from .errors import InputError
-from .matte_files import Matte
+from .. import bop
+from ..errors import InputError
+from ..matte.files import Matte
+from ..render.normals import CREASE_DEG
 from .mitsuba_render import render_rho, trace_refraction
 from .mitsuba_setup import libllvm_in_use, select_variant
-from .normals import CREASE_DEG
 
 # rho is judged by its bias and by an MAE against the sample noise of both renders (docs/CROSSCHECK.md, "rho");
 # max_rho_mae is an optional absolute cap on the MAE of all pixels (None: off).
@@ -334,7 +334,7 @@ def check_instance(scene: InstanceScene, heatmap_dir: Path, thresholds: dict, sc
     """Rebuild one instance in Mitsuba, compare, write its heatmap: (report row, error maps, dataset matte,
     Mitsuba matte). rho_samples: the dataset's rho samples (None: the instance's record). The row's `failures`
     are the thresholds it fails (none checked with scope "overall")."""
-    from . import io
+    from .. import io
 
     inst = scene.inst
     ds = bop.read_matte(inst)

@@ -16,9 +16,9 @@ import tempfile
 
 import numpy as np
 
-from .geometry import pixel_rays, project
+from ..geometry import pixel_rays, project
+from ..render.normals import CREASE_DEG, read_shading_mesh
 from .mitsuba_setup import select_variant
-from .normals import CREASE_DEG, read_shading_mesh
 
 MM = 1e-3                 # dataset mm -> Mitsuba metres
 SPAWN_EPS = 1e-6          # m; new ray origins move this far along the new direction (default spawn: 0.1 px errors)

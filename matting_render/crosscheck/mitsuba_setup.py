@@ -12,8 +12,8 @@ import os
 import re
 import sys
 
-from .devices import nvidia_driver_present
-from .errors import InputError
+from ..errors import InputError
+from ..render.devices import nvidia_driver_present
 
 CUDA_VARIANT = "cuda_ad_rgb"   # Mitsuba's CUDA variants trace with OptiX: --device cuda and optix both mean it
 AUTO_VARIANTS = (CUDA_VARIANT, "llvm_ad_rgb", "scalar_rgb")    # what auto picks from, in this order

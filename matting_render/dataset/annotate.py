@@ -25,19 +25,18 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bop
-from .config import RenderConfig, SceneConfig
-from .devices import choose_device
-from .errors import InputError
+from .. import bop
+from ..config import RenderConfig, SceneConfig
+from ..errors import InputError
+from ..matte.recipe import MatteRecipe
+from ..render.devices import choose_device
+from ..render.jobs import DEFAULT_WORKERS
+from .annotate_records import RECORDS, mask_agreement, read_record, rebuild
 from .models import check_watertight, closed_surface, open_edge_count
-from .recipe import MatteRecipe
-from .render import DEFAULT_WORKERS
 
-RECORDS = ".annotate"                      # per-image records, inside each scene folder
 OUTPUTS = ("flow", "rho", "xyz", "mask_matte")
 MODEL_DIRS = ("models", "models_eval")     # looked up in this order when --models-dir is not given
 REPORT = "annotate_report.json"
-WORST = 10                                 # instances listed in the summary
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,8 +130,8 @@ def repair_mesh(mesh, path):
 
 def load_model(root, obj_id: int, insts: list, opts: Options, iors: dict) -> Model:
     """One object's model, checked: found, readable, closed (or repaired with --repair)."""
-    from . import io
-    from .scenes.common import model_geom
+    from .. import io
+    from ..scenes.common import model_geom
 
     path = find_model(root, opts.models_dir, obj_id)
     if path is None:
@@ -169,7 +168,7 @@ def load_models(root, insts: list, opts: Options, scratch: Path) -> dict[int, Mo
 
 
 def write_repaired(models: dict[int, Model]) -> None:
-    from . import io
+    from .. import io
 
     for m in models.values():
         if m.repaired is not None:
@@ -213,17 +212,6 @@ def plan(insts: list, models: dict[int, Model], opts: Options, shard: tuple[int,
     units = [Unit(tuple(g), tuple(screen_depth(i, models[i.obj_id], opts) for i in g)) for g in groups.values()]
     k, n = shard
     return units[k::n]
-
-
-def read_record(path: Path) -> dict | None:
-    if not path.is_file():
-        return None
-    try:   # records are written atomically: an unreadable one is damage, not a killed run
-        rec = json.loads(path.read_text())
-        rec["instances"] = {int(e["gt_index"]): e for e in rec["instances"]}
-        return rec
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-        raise InputError(path, "damaged annotation record; delete it and rerun with --resume") from None
 
 
 def done_indices(unit: Unit) -> set[int]:
@@ -295,8 +283,8 @@ class Annotator:
     def jobs(self, unit: Unit, work: Path):
         """The unit's SceneImage (data passes of its objects; the 1-sample RGB is not used) and one MatteView per
         instance."""
-        from .io import write_png
-        from .render import MatteView, SceneImage, SceneObject
+        from ..io import write_png
+        from ..render.jobs import MatteView, SceneImage, SceneObject
 
         first, opts = unit.first, self.opts
         w, h, K = first.width, first.height, first.K.tolist()
@@ -314,7 +302,7 @@ class Annotator:
         return image, views
 
     def render_chunk(self, units: list[Unit]) -> list[dict]:
-        from .render import render_chunk
+        from ..render.jobs import render_chunk
 
         t0 = time.perf_counter()
         images, views = [], []
@@ -333,7 +321,7 @@ class Annotator:
     def write_unit(self, unit: Unit, blender: str, seconds: float) -> dict:
         """The unit's files, then its record (merged with earlier instances of the image); on failure the unit's
         files are removed again."""
-        from .io import write_json
+        from ..io import write_json
 
         work = unit.work(self.root)
         rec = read_record(unit.record) or {"instances": {}}
@@ -361,8 +349,8 @@ class Annotator:
     def write_instance(self, inst: bop.Instance, k: int, raw: dict, frames: Path, screen: float, blender: str,
                        seconds: float) -> dict:
         """xyz, mask_matte, flow and rho of one instance; its record entry (scene_rfa entry and report row)."""
+        from ..io import write_png, write_rgb_exr
         from .instance_files import instance_passes, rfa_entry, to_model_xyz, write_instance_matte
-        from .io import write_png, write_rgb_exr
 
         mask, pos = instance_passes(raw, k)
         write_rgb_exr(inst.path("xyz"), to_model_xyz(pos, inst.R, inst.t, mask))
@@ -386,18 +374,6 @@ def has_outputs(inst: bop.Instance, gt_index: int) -> bool:
     return all(bop.map_path(inst.scene_dir, k, inst.im_id, gt_index).is_file() for k in OUTPUTS)
 
 
-def mask_agreement(inst: bop.Instance, silhouette: np.ndarray) -> dict:
-    """IoU of the matte's silhouette with the dataset's amodal mask/ (None without one, or of another size)."""
-    p = inst.path("mask")
-    if not p.is_file():
-        return {"mask_px": None, "iou": None}
-    mask = bop.read_mask(p)
-    if mask.shape != silhouette.shape:
-        return {"mask_px": None, "iou": None, "note": f"{p.name}: size {mask.shape[1]}x{mask.shape[0]} differs"}
-    union = int((mask | silhouette).sum())
-    return {"mask_px": int(mask.sum()), "iou": float((mask & silhouette).sum() / union) if union else None}
-
-
 def relative(path: Path, root: Path) -> str:
     """`path` relative to the dataset when inside it (a record stays valid when the dataset moves)."""
     try:
@@ -407,66 +383,6 @@ def relative(path: Path, root: Path) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- JSONs, report
-def scene_records(scene_dir: Path) -> dict[int, dict]:
-    recs = {}
-    for p in sorted((Path(scene_dir) / RECORDS).glob("[0-9]*.json")):
-        r = read_record(p)
-        recs[int(r["im_id"])] = r
-    return recs
-
-
-def write_scene_rfa(scene: bop.Scene, recs: dict[int, dict]) -> None:
-    """scene_rfa.json of one scene: every image of scene_gt.json, an entry per instance ({} where none)."""
-    entries = {im: [{} for _ in gts] for im, gts in scene.gt.items()}
-    for im, r in recs.items():
-        for k, e in r["instances"].items():
-            if im in entries and k < len(entries[im]):
-                entries[im][k] = e["scene_rfa"]
-    for p in scene.dir.glob(".scene_rfa.*.json"):   # a killed rebuild's temporary (we hold the lock)
-        p.unlink(missing_ok=True)
-    bop.write_scene_json(scene.dir, "scene_rfa", entries)
-
-
-def rebuild(root, split: str, report: Path) -> list[dict]:
-    """scene_rfa.json of every scene of `split` with records, and the report of every annotated split, from the
-    records; returns the report's rows."""
-    from .io import write_json
-    from .work import scene_json_lock
-
-    with scene_json_lock(root):
-        for scene in bop.read_split(root, split).values():
-            recs = scene_records(scene.dir)
-            if recs:
-                write_scene_rfa(scene, recs)
-        rows = [e["report"] for sp in bop.splits(root) for d in bop.scene_dirs(Path(root) / sp)
-                for r in scene_records(d).values() for e in r["instances"].values()]
-        write_json(report, {"dataset": str(Path(root).resolve()), "summary": summarize(rows), "instances": rows})
-    return rows
-
-
-def summarize(rows: list[dict], worst: int = WORST) -> dict:
-    """IoU distribution over the instances that have a dataset mask; the worst of them."""
-    ious = np.array([r["iou"] for r in rows if r.get("iou") is not None], np.float64)
-    stats = {"iou_median": float(np.median(ious)), "iou_p5": float(np.percentile(ious, 5)),
-             "iou_min": float(ious.min())} if len(ious) else {"iou_median": None, "iou_p5": None, "iou_min": None}
-    ranked = sorted((r for r in rows if r.get("iou") is not None), key=lambda r: r["iou"])
-    secs = [r["seconds"] for r in rows if r.get("seconds") is not None]
-    return {"instances": len(rows), "with_mask": len(ious), **stats,
-            "seconds_per_instance": float(np.mean(secs)) if secs else None,
-            "worst": [{k: r[k] for k in ("instance", "obj_id", "iou", "matte_px", "mask_px", "valid_px")}
-                      for r in ranked[:worst]]}
-
-
-def summary_table(s: dict) -> str:
-    if not s["with_mask"]:
-        return f"{s['instances']} instances; no mask/ to compare the matte's silhouette with"
-    lines = [f"IoU of the matte's silhouette with mask/ (amodal), {s['with_mask']} of {s['instances']} instances: "
-             f"median {s['iou_median']:.4f}, p5 {s['iou_p5']:.4f}, min {s['iou_min']:.4f}",
-             f"worst {len(s['worst'])}:", f"  {'instance':<32} {'obj':>4} {'IoU':>7} {'matte px':>9} "
-             f"{'mask px':>8} {'valid px':>9}"]
-    lines += [f"  {w['instance']:<32} {w['obj_id']:>4} {w['iou']:>7.4f} {w['matte_px']:>9} {w['mask_px']:>8} "
-              f"{w['valid_px']:>9}" for w in s["worst"]]
-    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------------------------- the run

@@ -19,8 +19,8 @@ def amodal_extent(mask: np.ndarray, K, R, t, mesh) -> tuple[int, list[int]]:
     """(px_count_all, bbox_obj) as BOP's calc_gt_info gives them: over the whole silhouette, truncated part
     included. BOP renders on a canvas 3x the image; here Blender's amodal mask is kept inside the image and only
     an object that reaches past the frame is z-buffered on that canvas for the part outside."""
-    from .depth_render import mesh_arrays, render_depth
-    from .geometry import project
+    from ..depth_render import mesh_arrays, render_depth
+    from ..geometry import project
 
     h, w = mask.shape
     verts, faces = mesh_arrays(mesh)
@@ -61,9 +61,9 @@ def instance_passes(raw: dict, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 def write_instance_matte(flow_path, rho_path, frames: Path):
     """Decode a calibration frame folder and write its flow and rho EXRs; returns (Matte, the folder's manifest)."""
-    from .decode import decode_folder
-    from .io import read_json
-    from .matte_files import write_matte_exrs
+    from ..io import read_json
+    from ..matte.decode import decode_folder
+    from ..matte.files import write_matte_exrs
 
     matte = decode_folder(frames)
     write_matte_exrs(flow_path, rho_path, matte)

@@ -4,7 +4,7 @@ Stand-ins are chosen by the name's prefix (`bottle_1` -> bottle, variant 1); eac
 from a seed of its name, so the same name always gives the same mesh. All are closed and watertight, in mm,
 with the model +z axis up (the axis of revolution). Vessels (bottle, cup, mug, bowl, vase) have real wall
 thickness; profile corners are rounded so that the smooth vertex normals written to the PLY match the surface.
-Every model goes through `shaded` (matting_render.normals) before it is written: the PLY's vertices and normals
+Every model goes through `shaded` (matting_render.render.normals) before it is written: the PLY's vertices and normals
 are the renderers' shading mesh (split at creases: a CAD box, the mug's handle joint), so they read it unchanged.
 
 Output (`write_models`): models/obj_XXXXXX.ply (mm, centred on the bbox centre, binary, vertex normals),
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import UNITS_TO_MM, DatasetConfig
-from .errors import InputError
+from ..config import UNITS_TO_MM, DatasetConfig
+from ..errors import InputError
 
 SECTIONS = 96           # segments around the axis of revolution
 FILLET_MM = 1.2         # corner rounding of the profiles
@@ -196,8 +196,8 @@ def load_cad(path, units: str = "mm"):
     Refuses meshes that are not closed (vertices welded by position for the check)."""
     import trimesh
 
-    from .io import read_mesh
-    from .normals import file_vertex_normals
+    from ..io import read_mesh
+    from ..render.normals import file_vertex_normals
 
     path = Path(path)
     raw = read_mesh(path)
@@ -212,11 +212,11 @@ def load_cad(path, units: str = "mm"):
 
 
 def shaded(mesh, normals, crease_deg: float, source: str | None = None):
-    """`mesh` with the shading vertices and normals of matting_render.normals (what the renderers will read back
+    """`mesh` with the shading vertices and normals of matting_render.render.normals (what the renderers will read back
     from the written PLY); `source` names the file in the warning when its normals were averaged over creases."""
     import trimesh
 
-    from .normals import replaced_warning, shading_mesh, warn_once
+    from ..render.normals import replaced_warning, shading_mesh, warn_once
 
     s = shading_mesh(mesh.vertices, mesh.faces, normals, crease_deg)
     if s.replaced and source:
@@ -318,7 +318,7 @@ def model_info(m: Model) -> dict:
 def write_models(cfg: DatasetConfig, out_dir, models: list[Model] | None = None) -> list[Model]:
     """Write models/obj_XXXXXX.ply, models_info.json and objects.yaml under `out_dir` (of `models`, built from
     `cfg` when not given); return the models."""
-    from . import bop
+    from .. import bop
 
     models = build_models(cfg) if models is None else models
     bop.write_models(out_dir, {m.obj_id: m.mesh for m in models}, {m.obj_id: model_info(m) for m in models},

@@ -16,9 +16,9 @@ import sys
 import time
 from pathlib import Path
 
-from . import bop
-from .config import DatasetConfig
-from .errors import InputError
+from .. import bop
+from ..config import DatasetConfig
+from ..errors import InputError
 
 SCENE_ID = 0           # every rendered split is one scene folder
 

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bop
-from .config import DatasetConfig
-from .devices import choose_device
-from .errors import InputError
+from .. import bop
+from ..config import DatasetConfig
+from ..errors import InputError
+from ..render.devices import choose_device
+from ..render.jobs import DEFAULT_WORKERS
 from .instance_files import amodal_extent, gt_info, instance_passes, rfa_entry, to_model_xyz, write_instance_matte
-from .render import DEFAULT_WORKERS
 from .work import (
     SCENE_ID,
     Task,
@@ -47,7 +47,7 @@ class Renderer:
     """Renders chunks of images of one dataset folder; thread-safe (all state per call)."""
 
     def __init__(self, cfg: DatasetConfig, out, models, threads: int = 0, device: str = "cpu"):
-        from .backgrounds import BackgroundSource
+        from ..backgrounds import BackgroundSource
 
         self.cfg, self.out, self.threads, self.device = cfg, Path(out), threads, device
         self.stage_s: dict[str, float] = {}     # seconds per stage, summed over chunks (see `add_stage_s`)
@@ -58,7 +58,7 @@ class Renderer:
     def sample(self, tasks: list[Task], work: dict) -> dict:
         """The tasks' scenes {task: scenes.records.Scene} from the config's kind (scenes.kinds.KINDS), a split's
         images in one call (tabletop: a chunk's drops in one Blender process). `work`: {task: its scratch folder}."""
-        from .scenes.kinds import KINDS
+        from ..scenes.kinds import KINDS
 
         sampler = KINDS[self.cfg.scene.kind]
         models = {i: (self.mesh_path(i), m.mesh) for i, m in self.models.items()}
@@ -76,8 +76,8 @@ class Renderer:
     def jobs(self, s, work: Path):
         """The Blender jobs of one sampled scene: its SceneImage (background written to `work`) and one MatteView
         per instance."""
-        from .io import write_png
-        from .render import MatteView, SceneImage, SceneObject
+        from ..io import write_png
+        from ..render.jobs import MatteView, SceneImage, SceneObject
 
         cfg, cam = self.cfg, self.cfg.camera
         if not s.keeps_rgb:   # the screen shows a background image behind the objects
@@ -100,7 +100,7 @@ class Renderer:
         return image, views
 
     def render_chunk(self, tasks: list[Task]) -> list[dict]:
-        from .render import render_chunk
+        from ..render.jobs import render_chunk
 
         work = {t: work_dir(self.out, t) for t in tasks}
         images, views = [], []
@@ -136,7 +136,7 @@ class Renderer:
 
     def write_image(self, task: Task, s, work: Path, blender: str) -> dict:
         """RGB, depth and every instance's files of one rendered image; its record (written last) marks it done."""
-        from .io import write_json, write_png
+        from ..io import write_json, write_png
 
         t0 = time.perf_counter()
         d = scene_dir(self.out, task.split)
@@ -163,7 +163,7 @@ class Renderer:
 
     def write_instance(self, d: Path, im_id: int, k: int, inst, raw: dict, frames: Path, s, blender: str):
         """Masks, xyz and the decoded matte of instance k; returns its scene_gt, scene_gt_info, scene_rfa entries."""
-        from .io import write_png, write_rgb_exr
+        from ..io import write_png, write_rgb_exr
 
         cfg, K = self.cfg, self.cfg.camera.K
         idx = raw["index"]
@@ -241,7 +241,7 @@ def _comparable(fingerprint: dict) -> dict:
     """A fingerprint without unset keys and without scene/render keys at their defaults: a key added later (whose
     default keeps the old behaviour) is missing from earlier datasets' fingerprints and must not refuse --resume.
     A default that changed still refuses: the old fingerprint holds the old value."""
-    from .config import RenderConfig, SceneConfig
+    from ..config import RenderConfig, SceneConfig
 
     fp = _drop_unset(fingerprint)
     for name, defaults in (("scene", dataclasses.asdict(SceneConfig())), ("render", RenderConfig().to_dict())):
@@ -254,8 +254,8 @@ def _comparable(fingerprint: dict) -> dict:
 def check_scenes_fit(cfg: DatasetConfig, models) -> None:
     """Sample the first image of every split before anything is written: constraints no scene can meet are a
     config error (InputError naming the config), not a failure halfway through a render."""
-    from .scenes.common import model_geom
-    from .scenes.screen import sample_scene
+    from ..scenes.common import model_geom
+    from ..scenes.screen import sample_scene
 
     geoms = {m.obj_id: model_geom(m.mesh) for m in models}
     for split in cfg.splits.values():   # the screen sampler for every kind: a tabletop's drops need Blender
@@ -265,8 +265,8 @@ def check_scenes_fit(cfg: DatasetConfig, models) -> None:
 
 def _prepare(cfg: DatasetConfig, out: Path, resume: bool) -> list:
     """Everything that can refuse the job, before the first write; then models, fingerprint and camera."""
+    from ..io import read_json, write_json
     from . import models as mdl
-    from .io import read_json, write_json
 
     fp_path = out / "render_config.json"
     fp = config_fingerprint(cfg)

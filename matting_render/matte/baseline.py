@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .decode import LUMA, bits_to_int
+from .decode import bits_to_int
+from .files import Matte
+from .frames import LUMA
 from .graycode import CodeSpace
-from .matte_files import Matte
 
 PUBLISHED_THRESHOLD = 190 / 255
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import read_flow_exr, read_gray_exr, write_flow_exr, write_gray_exr
+from ..io import read_flow_exr, read_gray_exr, write_flow_exr, write_gray_exr
 
 
 @dataclass
@@ -41,8 +41,8 @@ def read_matte_exrs(flow_path, rho_path, mask: np.ndarray) -> Matte:
 def write_matte(out, matte: Matte, previews: bool = True) -> list[Path]:
     """A decoded folder (decode-graycode): flow.exr (R dx, G dy, B valid), rho.exr (Y), mask.exr (Y) and PNG
     previews."""
+    from ..io import write_png
     from .flowviz import flow_to_color
-    from .io import write_png
 
     out = Path(out)
     write_flow_exr(out / "flow.exr", matte.flow, matte.valid)

@@ -144,7 +144,7 @@ def manifest(cs: CodeSpace, packed: bool, ext: str, roi=None, inverse: bool = Tr
 
 def write_pattern_set(out: Path, cs: CodeSpace, packed: bool) -> dict:
     """16-bit PNGs of every frame (code-space size) plus white, black and manifest.json."""
-    from .io import write_json, write_png
+    from ..io import write_json, write_png
 
     out = Path(out)
     man = manifest(cs, packed, "png")

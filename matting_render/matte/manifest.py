@@ -2,7 +2,7 @@
 bad manifest is one line naming the field (`frames[3].file: ...`), never a KeyError or TypeError mid-decode."""
 from __future__ import annotations
 
-from .validation import boolean, choice, err, number, string
+from ..validation import boolean, choice, err, number, string
 
 REQUIRED = ("width", "height", "roi", "code", "packed", "frames", "white")
 OPTIONAL_FILES = ("mask", "rho", "rho_reference")

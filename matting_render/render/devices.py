@@ -15,7 +15,7 @@ import os
 import sys
 from dataclasses import dataclass
 
-from .errors import InputError
+from ..errors import InputError
 
 DEVICE_CHOICES = ("auto", "cpu", "cuda", "optix")
 GPU_DEVICES = ("optix", "cuda")            # auto's order: OptiX (RT cores) before plain CUDA
@@ -68,7 +68,7 @@ def available_devices() -> tuple[dict[str, list[str]], str]:
     """({"cuda": [names], "optix": [names]}, where that came from); one Blender probe per process at most."""
     if not nvidia_driver_present():
         return {}, "no NVIDIA driver found (libcuda, /dev/nvidia*)"
-    from .render import run_blender_script
+    from .jobs import run_blender_script
 
     try:
         found = run_blender_script("devices.py", {})

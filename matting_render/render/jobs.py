@@ -25,12 +25,12 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import InputError
+from ..errors import InputError
+from ..matte.recipe import RHO_ESTIMATORS, MatteRecipe
+from ..scenes.records import Distractor, Light, Tabletop  # the sampler's records travel to Blender as they are
 from .normals import CREASE_DEG, warn_once
-from .recipe import RHO_ESTIMATORS, MatteRecipe
-from .scenes.records import Distractor, Light, Tabletop  # the sampler's records travel to Blender as they are
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 # Two Blender processes at once by default (render, annotate): while one chunk's views are decoded and written
 # (Python, one core), the other chunk's Cycles renders use every core. Measured at TOD resolution on 2 cores:
 # 2.77 s a view against 3.20 s with one process (docs/RENDERING.md).
@@ -52,7 +52,7 @@ class MatteView:
     screen_depth: float  # mm, camera z of the screen plane
     ior: float = 1.5
     recipe: MatteRecipe = MatteRecipe()   # the dataset's or annotation's matte settings, whole
-    crease_deg: float = CREASE_DEG  # shading normals split where faces meet at more (matting_render.normals)
+    crease_deg: float = CREASE_DEG  # shading normals split where faces meet at more (matting_render.render.normals)
     # the published recipe's knobs (bench/render_matte.py); every dataset renders with these defaults
     packed: bool = True
     roi_margin: int = 4   # px around the projected mesh box

@@ -227,7 +227,7 @@ def read_shading_mesh(path, crease_deg: float = CREASE_DEG) -> ShadingMesh:
 
 @functools.lru_cache(maxsize=64)
 def _read_cached(path: str, _version, crease_deg: float) -> ShadingMesh:
-    from .io import read_mesh
+    from ..io import read_mesh
 
     mesh = read_mesh(path)
     s = shading_mesh(mesh.vertices, mesh.faces, file_vertex_normals(path, mesh), crease_deg)

@@ -66,7 +66,7 @@ def settle(bodies: list[Body], table_half_mm: float, frames: int = 600, threads:
 def settle_many(worlds: list[list[Body]], table_half_mm: float, frames: int = 600, threads: int = 0,
                 work_dir=None) -> list[tuple[list[Body], dict]]:
     """`settle` for several independent drops in one Blender process (blender_scripts/settle.py)."""
-    from ..render import run_blender_script
+    from ..render.jobs import run_blender_script
 
     job = {"worlds": [{"bodies": [{"mesh_path": b.mesh_path, "R": [list(r) for r in b.R], "t": list(b.t)}
                                   for b in bodies]} for bodies in worlds],

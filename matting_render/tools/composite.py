@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 
 def composite(background: np.ndarray, flow: np.ndarray, rho: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -58,7 +58,7 @@ def ssim(a: np.ndarray, b: np.ndarray, peak: float = 1.0) -> float:
 # ------------------------------------------------------------------------------------------ dataset walk
 def dataset_instances(dataset) -> list:
     """Every instance of every split (bop.Instance), or one InputError when the dataset has none."""
-    from . import bop
+    from .. import bop
 
     insts = bop.instances(dataset)
     if not insts:
@@ -70,7 +70,7 @@ def load_background(path, width: int, height: int) -> np.ndarray:
     """Background image as float 0..1 RGB, resized (area) to the dataset's image size."""
     import cv2
 
-    from .io import read_image, to_unit_float
+    from ..io import read_image, to_unit_float
 
     img = to_unit_float(read_image(path))
     if img.ndim == 2:
@@ -83,7 +83,7 @@ def load_background(path, width: int, height: int) -> np.ndarray:
 
 def combined_rgb(path) -> np.ndarray:
     """R, G, B of a (multilayer) Blender EXR: the Combined pass."""
-    from .io import read_exr
+    from ..io import read_exr
 
     ch = read_exr(path)
     pick = {c: next((k for k in ch if k.split(".")[-1] == c and "Combined" in k), c) for c in "RGB"}
@@ -95,9 +95,9 @@ def combined_rgb(path) -> np.ndarray:
 
 def calibration_view(dataset, inst, out_dir, rho_samples: int, screen_image):
     """The calibration job that renders instance `inst` alone over `screen_image` shown on its screen."""
-    from . import bop
-    from .recipe import MatteRecipe
-    from .render import MatteView
+    from .. import bop
+    from ..matte.recipe import MatteRecipe
+    from ..render.jobs import MatteView
 
     path, where = inst.json_path("scene_rfa"), f"image {inst.im_id} instance {inst.gt_index}"
     rfa = {k: bop.require(inst.rfa, k, path, where) for k in ("screen_depth_mm", "ior", "code")}
@@ -114,8 +114,8 @@ def calibration_view(dataset, inst, out_dir, rho_samples: int, screen_image):
 def compare_with_render(inst, frames_dir: Path, background: np.ndarray) -> dict:
     """PSNR / SSIM of the matte's composite over `background` against the Blender render in `frames_dir`, inside
     the object's box (and its mask) within the rendered region."""
-    from . import bop
-    from .io import read_json
+    from .. import bop
+    from ..io import read_json
 
     man = read_json(frames_dir / "manifest.json")
     x0, y0, x1, y1 = man["roi"]
@@ -136,8 +136,8 @@ def compare_with_render(inst, frames_dir: Path, background: np.ndarray) -> dict:
 def validate(dataset, background, max_instances: int | None = None, rho_samples: int = 128,
              threads: int = 0) -> list[dict]:
     """Blender render of each object over `background` vs the composite of its dataset matte."""
-    from .io import to_unit_float, write_png
-    from .render import render_calibration
+    from ..io import to_unit_float, write_png
+    from ..render.jobs import render_calibration
 
     dataset = Path(dataset)
     insts = dataset_instances(dataset)[:max_instances]

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 PANELS = ("rgb", "flow", "rho", "mask", "mask_visib", "xyz")
 
@@ -34,9 +34,9 @@ def _fit(img: np.ndarray, size: int) -> np.ndarray:
 
 def instance_panels(inst, model_info: dict, size: int = 128) -> list:
     """The six panels (uint8 RGB, size x size) of one instance (bop.Instance)."""
-    from . import bop
-    from .flowviz import flow_to_color
-    from .io import read_image
+    from .. import bop
+    from ..io import read_image
+    from ..matte.flowviz import flow_to_color
 
     rgb = bop.read_rgb(inst)
     x0, y0, x1, y1 = crop_box(inst.info, inst.width, inst.height)
@@ -56,7 +56,7 @@ def instance_panels(inst, model_info: dict, size: int = 128) -> list:
 
 def contact_sheet(dataset, max_instances: int = 24, size: int = 128) -> np.ndarray:
     """Stack instance rows of every split (train_pbr first), at most `max_instances` rows."""
-    from . import bop
+    from .. import bop
 
     insts = bop.instances(dataset)[:max_instances]
     if not insts:
