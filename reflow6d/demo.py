@@ -40,16 +40,16 @@ def matte_showcase(out: Path) -> list[dict]:
     """Render and decode the Gray-code matte of a glass sphere and a bottle; PNG previews + sphere error."""
     import trimesh
 
-    from matting_render.crosscheck.analytic import sphere_refraction
     from matting_render.backgrounds import procedural_background_srgb, srgb_to_linear
-    from matting_render.tools.composite import composite
-    from matting_render.matte.decode import decode_folder
-    from matting_render.matte.flowviz import wheel_legend
-    from matting_render.io import write_png
-    from matting_render.matte.files import write_matte
+    from matting_render.crosscheck.analytic import sphere_refraction
     from matting_render.dataset.models import centre, procedural
+    from matting_render.io import write_png
+    from matting_render.matte.decode import decode_folder
+    from matting_render.matte.files import write_matte
+    from matting_render.matte.flowviz import wheel_legend
     from matting_render.matte.recipe import MatteRecipe
     from matting_render.render.jobs import MatteView, render_calibration
+    from matting_render.tools.composite import composite
 
     W, H = 320, 240
     K = [[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]]
