@@ -6,10 +6,10 @@ refraction-only BSDF at 1 sample (one exact ray per pixel centre), white and bla
 object-index pass, and the rho frame: a Glass BSDF in front of a white screen at many samples (Cycles' adaptive
 sampling stops converged pixels).
 The scene is built once. The code, white and black frames come from one render (`stacked`, the default): a stack
-of see-through screen layers, one per frame, each emitting into its own light group (`bcommon.ScreenStack`);
+of see-through screen layers, one per frame, each emitting into its own light group (`bscreen.ScreenStack`);
 unstacked, one render per frame, swapping the screen's texture images.
 
-The screen (`bcommon.Screen`) shows a pattern through two 1-D textures (one texel row for x patterns, one texel
+The screen (`bscreen.Screen`) shows a pattern through two 1-D textures (one texel row for x patterns, one texel
 column for y patterns) added together: a packed frame may hold x and y patterns in different channels.
 """
 from __future__ import annotations

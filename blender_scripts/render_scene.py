@@ -12,7 +12,7 @@ Job: {"images": [SceneImage as dict, ...], "threads": N, "device": D}, each imag
   ones.
 A tabletop image (`SceneImage.tabletop`, docs/SCENES.md) has no screen: a textured table (index 2000), Cycles'
 sky with its zenith along the table's up and area lights; every pass covers the whole frame.
-The background screen is the Gray-code calibration screen (bcommon.Screen) in photo mode, so pixel
+The background screen is the Gray-code calibration screen (bscreen.Screen) in photo mode, so pixel
 (u, v) of the background image is what the camera sees at (u, v) without the objects, exactly as in the matte.
 """
 from __future__ import annotations
