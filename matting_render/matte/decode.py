@@ -10,16 +10,17 @@ than guessed. Noise-free frames (renders) have a noise estimate of exactly 0: th
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
+from .coarse import add_coarse, coarse_codes
 from .files import Matte
 from .frames import LUMA, capture_files, load_frame_folder, read_single
 from .graycode import CodeSpace
+from .median import median0, median_network  # noqa: F401  (median_network: tests reach it here)
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,12 @@ class DecodeOptions:
     min_fill: float = 0.5       # white - black under this fraction of the brightest within 2 px: lit by blur only
     sure_k: float = 6.0         # a pixel with a bit under this many sigmas must fit its neighbours (consistent)
     max_jump: float = 2.0       # px per axis by which the neighbours' prediction may miss
+    # coarse decoding (matte/coarse.py): a bit is sure under max(min_contrast (w - b), coarse_k sigma), and the
+    # stated precision adds coarse_margin texels for a sure bit misread just past its edge
+    coarse_k: float = 1.5
+    coarse_margin: float = 1.0
+    coarse_fill: float = 0.75
+    coarse_live_k: float = 3.0
 
 
 def bits_to_int(bits: np.ndarray) -> np.ndarray:
@@ -46,50 +53,6 @@ def captured(man: dict, frames: dict[str, np.ndarray], entry, what: str) -> np.n
     """Every capture of one frame entry, stacked: (captures, h, w, 3) (a view when there is one)."""
     names = capture_files(man, entry, what)
     return frames[names[0]][None] if len(names) == 1 else np.stack([frames[n] for n in names])
-
-
-@functools.cache
-def median_network(n: int) -> list[tuple[int, int, bool, bool]]:
-    """Compare-exchange steps (i, j, min to i needed, max to j needed) that sort the middle wire(s) of n: Batcher's
-    odd-even merge sort over the next power of two (wires past n hold +inf: their steps drop out), pruned to what
-    the middle wires depend on."""
-    m, pairs, p = 1 << max(0, (n - 1).bit_length()), [], 1
-    while p < m:
-        k = p
-        while k >= 1:
-            for j in range(k % p, m - k, 2 * k):
-                pairs += [(i + j, i + j + k) for i in range(min(k, m - j - k))
-                          if (i + j) // (2 * p) == (i + j + k) // (2 * p) and i + j + k < n]
-            k //= 2
-        p *= 2
-    need, steps = {n // 2, (n - 1) // 2}, []
-    for a, b in reversed(pairs):
-        if a in need or b in need:
-            steps.append((a, b, a in need, b in need))
-            need |= {a, b}
-    return steps[::-1]
-
-
-def median0(planes: np.ndarray, block: int = 1 << 14) -> np.ndarray:
-    """np.median(planes, axis=0), the same to the bit (NaN where any value is NaN), about 8x faster: np.median
-    partitions pixel by pixel; a median network runs whole blocks of pixels, small enough to stay in the CPU cache."""
-    n, flat = len(planes), planes.reshape(len(planes), -1)
-    out = np.empty(flat.shape[1], planes.dtype)
-    for s in range(0, flat.shape[1], block):
-        w = [flat[i, s:s + block].copy() for i in range(n)]
-        spare = np.empty_like(w[0])
-        for a, b, lo, hi in median_network(n):
-            if lo and hi:
-                np.minimum(w[a], w[b], out=spare)
-                np.maximum(w[a], w[b], out=w[b])
-                w[a], spare = spare, w[a]
-            else:
-                np.minimum(w[a], w[b], out=w[a]) if lo else np.maximum(w[a], w[b], out=w[b])
-        # as numpy's mean of the middle one or two: summed from 0 (so -0 comes out +0), then halved
-        mid = np.add(w[(n - 1) // 2], 0.0, out=out[s:s + block])
-        if n % 2 == 0:
-            np.divide(np.add(mid, w[n // 2], out=mid), 2, out=mid)
-    return out.reshape(planes.shape[1:])
 
 
 def box_mean(planes: np.ndarray, size: int) -> np.ndarray:
@@ -306,27 +269,38 @@ def decode_rows(pf: PatternFrames, rows: slice, opts: DecodeOptions, out: dict, 
     return True
 
 
-def noise_tests(noise: Noise, lum: np.ndarray, opts: DecodeOptions):
+def noise_tests(noise: Noise, lum: np.ndarray, floors: list, opts: DecodeOptions):
     """Noisy frames: (trusted: white - black well above the noise, every bit several sigma out of it and its
-    pattern alive around the pixel; shaky: some bit under sure_k sigma), or None when the estimate is 0 anyway."""
+    pattern alive around the pixel; shaky: some bit under sure_k sigma; sees: white - black well above the noise;
+    per pair sure: the bit over its contrast floor (`floors`) and coarse_k sigma, alive: not blurred out), or None
+    when the estimate is 0 anyway."""
     sigma = residual_noise(None, noise.resid) if noise.is_spread else residual_noise(noise.resid)
     if not sigma.any():
         return None
-    ok = lum >= np.maximum(opts.min_signal, opts.signal_k * median0(sigma))
-    shaky = np.zeros_like(ok)
-    for d, s in zip(noise.diff, sigma):
+    sees = lum >= np.maximum(opts.min_signal, opts.signal_k * median0(sigma))
+    ok, shaky = sees.copy(), np.zeros_like(sees)
+    sure, alive = np.empty(noise.diff.shape, bool), np.empty(noise.diff.shape, bool)
+    for k, (d, s) in enumerate(zip(noise.diff, sigma)):
         mag = np.abs(d)
         ok &= mag >= opts.noise_k * s
-        ok &= np.sqrt(box_mean(np.square(d)[None], 7)[0]) >= opts.live_k * s   # not blurred out
+        rms = np.sqrt(box_mean(np.square(d)[None], 7)[0])
+        ok &= rms >= opts.live_k * s   # not blurred out
+        np.greater_equal(rms, opts.coarse_live_k * s, out=alive[k])
         shaky |= mag < opts.sure_k * s   # noise could have flipped it
-    return ok, shaky
+        np.greater_equal(mag, np.maximum(floors[k], opts.coarse_k * s), out=sure[k])
+    return ok, shaky, sees, sure, alive
 
 
 def read_codes(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions()):
     """Frames -> (code space, {"x", "y"}: texel index per roi pixel, trusted: every bit of both axes readable above
-    noise and a neighbour agrees, white - black luminance per roi pixel). Exact frames (renders) are decoded in row
-    blocks that stay in the CPU cache, each frame read once; noisy ones (photos) whole, keeping what the noise
-    estimate needs."""
+    noise and a neighbour agrees, white - black luminance per roi pixel)."""
+    return read_all(man, frames, opts)[:4]
+
+
+def read_all(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = DecodeOptions()):
+    """read_codes' four and the coarse decode of noisy frames (coarse.Coarse; None for exact frames: every pixel
+    is valid or nothing). Exact frames (renders) are decoded in row blocks that stay in the CPU cache, each frame
+    read once; noisy ones (photos) whole, keeping what the noise estimate needs."""
     pf, out, noise = PatternFrames(man, frames), {}, None
     step = max(1, BLOCK_PIXELS // pf.shape[1])
     if pf.repeated or not all(decode_rows(pf, slice(y, y + step), opts, out) for y in range(0, pf.shape[0], step)):
@@ -335,11 +309,19 @@ def read_codes(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = D
         decode_rows(pf, slice(None), opts, out, noise)
     codes, trusted, lum = {"x": out["x"], "y": out["y"]}, out["trusted"], out["lum"]
     trusted &= lit_directly(lum, opts.min_fill)
-    tests = noise_tests(noise, lum, opts) if noise is not None else None
+    tests, coarse = None, None
+    if noise is not None:
+        wb = pf.white_black(slice(None))[2]
+        floors = [opts.min_contrast * np.maximum(np.subtract(*wb[c]), 0.0) for c in pf.sig]
+        tests = noise_tests(noise, lum, floors, opts)
     if tests is not None:
-        trusted &= tests[0]
-        trusted = consistent(codes, trusted, tests[1], pf.cs.subpixel, opts.max_jump)
-    return pf.cs, codes, trusted, lum
+        ok, shaky, sees, sure, alive = tests
+        trusted &= ok
+        trusted = consistent(codes, trusted, shaky, pf.cs.subpixel, opts.max_jump)
+        cs, sees = pf.cs, sees & lit_directly(lum, opts.coarse_fill)
+        coarse = coarse_codes(pf.order, noise.diff, sure, alive, sees, {"x": cs.bits_x, "y": cs.bits_y},
+                              {"x": cs.cols, "y": cs.rows})
+    return pf.cs, codes, trusted, lum, coarse
 
 
 def apply_homography(H: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -418,7 +400,7 @@ def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = Decod
     (photos of a monitor), landing points go through the object-free screen map, the mask is where the code
     differs from the reference's by 2 texels or more (or cannot be read), and pixels the reference could not
     read are invalid; rho, unless given, is white - black over the reference's."""
-    cs, codes, trusted, lum = read_codes(man, frames, opts)
+    cs, codes, trusted, lum, coarse = read_all(man, frames, opts)
     W, H = int(man["width"]), int(man["height"])
     x0, y0, x1, y1 = man["roi"]
     if reference is None:   # per texel index once, then looked up
@@ -448,6 +430,7 @@ def decode(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = Decod
     inside = mask & valid_roi
     for c, f in enumerate(flow_roi):   # 0 elsewhere (Matte.empty)
         np.copyto(matte.flow[y0:y1, x0:x1, c], f, where=inside)
+    add_coarse(matte, cs, codes, trusted, coarse, mask, reference, man["roi"], opts.coarse_margin)
     if rho is None and reference is not None:
         rho = np.maximum(lum, 0.0) / np.maximum(reference.signal, 1e-6)
     if rho is not None:

@@ -19,6 +19,11 @@ class Matte:
     rho: np.ndarray
     mask: np.ndarray
     screen: object = None   # decode.ScreenMap: the object-free screen map a photo was decoded with
+    # decode's every precision (docs/FORMATS.md, "Precision"): flow (H, W, 2) wherever decoded (valid or coarse),
+    # precision (H, W, 2) px per axis, decoded bool; None for a matte not decoded from frames
+    coarse_flow: np.ndarray | None = None
+    precision: np.ndarray | None = None
+    decoded: np.ndarray | None = None
 
     @classmethod
     def empty(cls, width: int, height: int) -> Matte:
@@ -39,7 +44,8 @@ def read_matte_exrs(flow_path, rho_path, mask: np.ndarray) -> Matte:
 
 
 def write_matte(out, matte: Matte, previews: bool = True) -> list[Path]:
-    """A decoded folder (decode-graycode): flow.exr (R dx, G dy, B valid), rho.exr (Y), mask.exr (Y) and PNG
+    """A decoded folder (decode-graycode): flow.exr (R dx, G dy, B valid), rho.exr (Y), mask.exr (Y), when the
+    matte has them flow_coarse.exr (R dx, G dy, B decoded) and uncertainty.exr (R, G px, B decoded), and PNG
     previews."""
     from ..io import write_png
     from .flowviz import flow_to_color
@@ -49,6 +55,10 @@ def write_matte(out, matte: Matte, previews: bool = True) -> list[Path]:
     write_gray_exr(out / "rho.exr", matte.rho)
     write_gray_exr(out / "mask.exr", matte.mask.astype(np.float32))
     paths = [out / "flow.exr", out / "rho.exr", out / "mask.exr"]
+    if matte.precision is not None:
+        write_flow_exr(out / "flow_coarse.exr", matte.coarse_flow, matte.decoded)
+        write_flow_exr(out / "uncertainty.exr", matte.precision, matte.decoded)
+        paths += [out / "flow_coarse.exr", out / "uncertainty.exr"]
     if previews:
         write_png(out / "flow.png", flow_to_color(matte.flow, matte.valid))
         write_png(out / "rho.png", (np.clip(matte.rho, 0, 1) * 255 + 0.5).astype(np.uint8))
