@@ -178,7 +178,7 @@ def decode_cmd(frames_dir, out, reference, min_contrast, min_signal):
         ref = (f" (screen map from {reference}: rms {matte.screen.rms_px:.2f} px, "
                f"{100 * matte.screen.inlier_fraction:.0f} % inliers)")
     click.echo(f"decoded in {dt:.2f} s{ref}: mask {int(m.sum())} px, valid {int((matte.valid & m).sum())} px "
-               f"inside; wrote flow.exr, rho.exr, mask.exr and previews to {out}")
+               f"inside; wrote flow.exr, rho.exr, mask.exr, flow_coarse.exr, uncertainty.exr and previews to {out}")
 
 
 @click.command("crosscheck")
