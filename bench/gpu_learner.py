@@ -57,13 +57,13 @@ def iterations_per_s(log_csv: Path) -> float:
 def crop_ms(checkpoint: Path, pack, device: str, amp: str, repeats: int) -> float:
     """Median ms of Predictor.predict_crops on one test crop (crop, network, pose; batch 1)."""
     from reflow6d.data import crop_for_inference
-    from reflow6d.evaluate import _pack_jobs
+    from reflow6d.evaluate import pack_jobs
     from reflow6d.infer import Predictor, torch_network
     from reflow6d.model import input_normalisation
 
     p = Predictor.from_checkpoint(checkpoint, device=device, runtime="torch")
     p.network = torch_network(p.model, amp)
-    (obj_id, _, (win, rec)) = next(iter(_pack_jobs(pack, [p]).values()))[0]
+    (obj_id, _, (win, rec)) = next(iter(pack_jobs(pack, [p]).values()))[0]
     d, norm = p.cfg.data, input_normalisation(p.cfg.model)
     times = []
     for i in range(repeats + 5):

@@ -78,12 +78,12 @@ def bench_loader(cfg: Config, data_root, batch, n_batches):
     from matting_render.bop import resolve_obj_ids
     from reflow6d.data import BOPMatteDataset
     from reflow6d.model import input_normalisation
-    from reflow6d.train import DataStream, _make_loader
+    from reflow6d.stream import DataStream, make_loader
 
     cfg.train.batch_size = batch
     ds = BOPMatteDataset(data_root, resolve_obj_ids(data_root, []), cfg.data, cfg.model.n_regions,
                          input_normalisation(cfg.model))
-    batches = iter(DataStream(*_make_loader(ds, cfg.train, 1, data_root)))
+    batches = iter(DataStream(*make_loader(ds, cfg.train, 1, data_root)))
     times = []
     for i in range(n_batches + 1):
         t0 = time.perf_counter()

@@ -19,6 +19,7 @@ COMMANDS = {
     "composite": "matting_render.commands:composite_cmd",
     "validate": "matting_render.commands:validate_cmd",
     "viz": "matting_render.commands:viz_cmd",
+    "configs": "matting_render.commands:configs_cmd",
 }
 
 

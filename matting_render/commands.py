@@ -68,9 +68,12 @@ def parse_shard(value: str) -> tuple[int, int]:
               help="Images per Blender process (default: up to 16, so every worker gets work; a kill loses at "
                    "most one chunk).")
 @click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True, help=DEVICE_HELP)
-def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, device):
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a config value, any depth (e.g. scene.distance_mm=[300,400], splits.test.views=20; "
+                   "parsed as YAML, checked like the file's); repeatable.")
+def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, device, overrides):
     """Render a BOP dataset of glass objects: RGB, depth, masks, xyz and the refractive matte (flow, rho)."""
-    cfg = load_config(config, models_dir=models_dir)
+    cfg = load_config(config, models_dir=models_dir, overrides=overrides)
     if views is not None:
         cfg = cfg.with_views(views)
     res = render_dataset(cfg, out, workers=workers, shard=parse_shard(shard), resume=resume,
@@ -312,3 +315,11 @@ def viz_cmd(dataset, out, max_instances):
     write_png(out, sheet)
     rows = (sheet.shape[0] + 4) // (128 + 4)
     click.echo(f"{rows} instance rows (columns: {', '.join(PANELS)}); wrote {out}")
+
+
+@click.command("configs")
+def configs_cmd():
+    """List the stock dataset configs (`render --config NAME`)."""
+    from .config_tree import stock_config_lines
+
+    click.echo("\n".join(stock_config_lines("dataset")))

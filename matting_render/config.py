@@ -12,10 +12,11 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .config_tree import read_config_file, resolve_config, with_overrides
 from .errors import InputError
 from .matte.recipe import RHO_ESTIMATORS, MatteRecipe
 from .render.normals import CREASE_DEG
-from .validation import boolean, check_keys, choice, err, number, number_range, read_yaml, section, string
+from .validation import boolean, check_keys, choice, err, number, number_range, section, string
 
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 ROTATIONS = ("uniform", "upright")
@@ -359,10 +360,21 @@ def _continuous_symmetries(path, where, v):
     return out
 
 
-def load_config(path, models_dir=None) -> DatasetConfig:
-    """Read and validate a YAML dataset config; `models_dir` (from the command line) replaces the config's."""
-    path = Path(path)
-    data = read_yaml(path)
-    if models_dir is not None and isinstance(data, dict):
+def load_config(path, models_dir=None, overrides=()) -> DatasetConfig:
+    """Read and validate a YAML dataset config and its `base:` chain (config_tree); `models_dir` (from the command
+    line) replaces the config's; `overrides`: `--set KEY=VALUE` texts (e.g. `scene.distance_mm=[300, 400]`,
+    `splits.test.views=20`), each refused in one line naming it. Relative folders resolve against the file."""
+    path = resolve_config(path, "dataset").resolve()
+    data = read_config_file(path)
+    if models_dir is not None:
         data = dict(data, models_dir=str(Path(models_dir).resolve()))
-    return parse_config(data, path.resolve())
+
+    def validate(d, label):
+        try:
+            return parse_config(d, path)
+        except InputError as e:
+            if label is None:
+                raise
+            raise InputError(label, e.problem) from None
+
+    return with_overrides(data, overrides, (), validate)

@@ -7,7 +7,6 @@ Conventions (../shared/CONVENTIONS.md): OpenCV camera, pose model-to-camera `x =
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def transform(X, R, t) -> np.ndarray:
@@ -36,12 +35,16 @@ def pixel_rays(K, width: int, height: int) -> np.ndarray:
 
 def rotation_about(axis, angle: float) -> np.ndarray:
     """Rotation (3, 3) by `angle` (rad) about the direction of `axis` (any length but zero)."""
+    from scipy.spatial.transform import Rotation  # here: the learner machine imports this module without scipy
+
     a = np.asarray(axis, np.float64).reshape(3)
     return Rotation.from_rotvec(a / np.linalg.norm(a) * angle).as_matrix()
 
 
 def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
     """n rotations (n, 3, 3) uniform on SO(3): normalised Gaussian quaternions, drawn (w, x, y, z) per row."""
+    from scipy.spatial.transform import Rotation
+
     q = rng.normal(size=(n, 4))
     return Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()    # scipy wants (x, y, z, w)
 

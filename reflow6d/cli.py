@@ -1,4 +1,4 @@
-"""`reflow6d` command line: pack, train, evaluate, predict (imported lazily: `--help` does not load torch).
+"""`reflow6d` command line: pack, train, evaluate, predict, demo (imported lazily: `--help` does not load torch).
 Without click (the learner machine): `python -m reflow6d.learner` (train and evaluate)."""
 from matting_render.cli import make_group
 
@@ -6,7 +6,9 @@ COMMANDS = {
     "pack": "reflow6d.commands:pack_cmd",
     "train": "reflow6d.commands:train_cmd",
     "evaluate": "reflow6d.commands:evaluate_cmd",
-    "predict": "reflow6d.predict:predict_cmd",
+    "predict": "reflow6d.commands:predict_cmd",
+    "demo": "reflow6d.commands:demo_cmd",
+    "configs": "reflow6d.commands:configs_cmd",
 }
 
 main = make_group(COMMANDS, "Train and evaluate ReFlow6D on BOP folders with refractive mattes.")

@@ -9,11 +9,11 @@ import click
 
 from matting_render.errors import InputError
 
-from .config import ABLATIONS, apply_ablations, check, load_config
-from .evaluate import _check_box_noise, box_comparison, box_folder, evaluate_checkpoint, evaluate_pack
+from .boxes import box_comparison, box_folder, check_box_noise
+from .config import ABLATIONS, RGB_CODECS, apply_ablations, check, load_config
+from .evaluate import evaluate_checkpoint, evaluate_pack
+from .predict import MIN_BOX_PX, predict_image
 from .train import plan_runs, run_summary, train
-
-RGB_CODECS = ("png", "jpeg")   # reflow6d.pack.RGB_CODECS, which imports torch: `--help` must not (tested)
 
 
 @click.command("train")
@@ -88,7 +88,7 @@ def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, 
                  targets_filename, no_vsd, n_overlays):
     """Run ReFlow6D on a split and score it with the BOP toolkit's metrics (AR, ADD(-S), keypoint MAE)."""
     noises = list(dict.fromkeys(float(x) for x in box_noise)) or [0.0]
-    _check_box_noise(detections, noises)
+    check_box_noise(detections, noises)
     from .pack import is_pack
 
     if is_pack(data):
@@ -148,3 +148,55 @@ def pack_cmd(dataset, out, objs, config_path, overrides, test_split, targets_fil
     click.echo(f"wrote {out} ({mb:.1f} MiB): {meta['train']['n']} training windows of {meta['train']['split']}, "
                f"{meta['test']['n']} test crops of {meta['test']['split'] or 'no split'}, objects {meta['obj_ids']}, "
                f"input_res {cfg.data.input_res}, RGB {codec}")
+
+
+@click.command("predict")
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Trained ReFlow6D checkpoint (.pt).")
+@click.option("--image", required=True, type=click.Path(dir_okay=False, path_type=Path), help="RGB image.")
+@click.option("--camera", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Intrinsics: BOP camera.json (fx, fy, cx, cy) or {\"cam_K\": [9 numbers]}.")
+@click.option("--bbox", default=None,
+              help=f"One box x,y,w,h in pixels (with --obj unless the model has one object); it must overlap the "
+                   f"image by at least {MIN_BOX_PX} px each way.")
+@click.option("--detections", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="BOP detections JSON of this image (bbox, category_id, score).")
+@click.option("--obj", type=int, default=None, help="Object id of --bbox, or a filter on --detections.")
+@click.option("--models-info", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="The dataset's models_info.json: the checkpoint's objects are checked against it (ids and "
+                   "models_info entries) and each object's 3D box is drawn. Without it nothing can be checked "
+                   "(the image alone does not say which objects it shows) and the model axes are drawn.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Output folder: poses.json and overlay.png.")
+@click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
+@click.option("--runtime", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
+              help="onnx: the network exported to ONNX (on first use, into CHECKPOINT.<hash>.onnx beside the "
+                   "checkpoint) and run by ONNX Runtime, CPU only; torch: PyTorch eager; auto: onnx on the CPU, "
+                   "else torch. Outputs agree to 1e-4; onnx is the faster on the CPU (bench/infer_speed.py).")
+def predict_cmd(checkpoint, image, camera, bbox, detections, obj, models_info, out, device, runtime):
+    """Estimate the 6D pose (R, t in mm, OpenCV camera) of each boxed object in one RGB image."""
+    poses, n, overlay = predict_image(checkpoint, image, camera, bbox, detections, obj, models_info, out, device,
+                                      runtime)
+    click.echo(f"wrote {poses} ({n} poses) and {overlay}")
+
+
+@click.command("demo")
+@click.option("--out", "out", default="demo_out", show_default=True, type=click.Path(file_okay=False),
+              help="Working folder (dataset, run).")
+@click.option("--report", "report", default="demo_report", show_default=True, type=click.Path(file_okay=False),
+              help="Report folder (index.md and pictures).")
+@click.option("--iterations", type=int, default=1500, show_default=True, help="Training iterations.")
+@click.option("--views", type=int, default=None, help="Images per split (default: configs/demo.yaml).")
+def demo_cmd(out, report, iterations, views):
+    """Run the whole pipeline on the demo dataset and write a report with pictures (make demo)."""
+    from .demo import run_demo
+
+    run_demo(out, report, iterations, views)
+
+
+@click.command("configs")
+def configs_cmd():
+    """List the stock training configs (`train --config NAME`)."""
+    from matting_render.config_tree import stock_config_lines
+
+    click.echo("\n".join(stock_config_lines("train")))

@@ -13,10 +13,10 @@ import dataclasses
 import functools
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
 
+from matting_render.config_tree import read_config_file, resolve_config, with_overrides
 from matting_render.errors import InputError
-from matting_render.validation import boolean, check_keys, choice, err, number, read_yaml, section, string
+from matting_render.validation import boolean, check_keys, choice, err, number, section, string
 
 MODES = ("refractive", "geometric")
 AMP_MODES = ("none", "bf16")
@@ -24,6 +24,7 @@ PNP_FLOW = ("raw", "tanh")
 PNP_INIT = ("torch", "gdrn")
 RESNETS = ("resnet18", "resnet34")
 ABLATIONS = ("no_flow", "no_rho", "no_composite", "geometric")
+RGB_CODECS = ("png", "jpeg")    # how a pack stores its RGB windows (reflow6d.pack; `reflow6d pack --rgb`)
 BACKBONE_STRIDE = 32
 
 
@@ -213,14 +214,28 @@ FIELDS = {
 
 
 # ------------------------------------------------------------------------------------------------ cross-field checks
+# each loss term and the maps the network must predict for it: the one rule behind losses.compute_losses and
+# active_loss_terms (an ablated map takes every loss that uses it along; the composite needs flow and rho)
+LOSS_TERM_MAPS = {"mask": (), "flow": ("flow",), "rho": ("rho",), "xyz": ("xyz",), "region": (), "rot": (),
+                  "centroid": (), "z": (), "composite": ("flow", "rho")}
+
+
+def predicted_maps(cfg: ModelConfig) -> set[str]:
+    """The maps a model of this config predicts besides mask and regions (model.head_layout follows it)."""
+    if cfg.mode == "geometric":
+        return {"xyz"}
+    return {k for k, on in (("flow", cfg.use_flow), ("rho", cfg.use_rho)) if on}
+
+
+def loss_term_applies(term: str, maps, loss: LossConfig) -> bool:
+    """A term exists for a model predicting `maps` (whatever its weight)."""
+    return set(LOSS_TERM_MAPS[term]) <= set(maps) and not (term == "composite" and loss.no_composite)
+
+
 def active_loss_terms(cfg: Config) -> list[str]:
     """The loss terms this model can produce (losses.compute_losses), whatever their weights."""
-    terms = ["mask", "region", "rot", "centroid", "z"]
-    if cfg.model.mode == "geometric":
-        return terms + ["xyz"]
-    maps = [k for k, on in (("flow", cfg.model.use_flow), ("rho", cfg.model.use_rho)) if on]
-    # the composite needs both maps: an ablated map takes every loss that uses it along
-    return terms + maps + (["composite"] if len(maps) == 2 and not cfg.loss.no_composite else [])
+    maps = predicted_maps(cfg.model)
+    return [t for t in LOSS_TERM_MAPS if loss_term_applies(t, maps, cfg.loss)]
 
 
 def check(cfg: Config, path) -> None:
@@ -277,95 +292,19 @@ def config_from_checkpoint(d, path) -> Config:
     return config_from_dict(d, path, cross_checks=False)
 
 
-def read_config_file(path) -> dict:
-    """The mapping of a YAML config with its `base: FILE` chain merged in (FILE relative to the including file;
-    mappings merge key by key and the including file wins; an empty section keeps the base's; cycles refused)."""
-    return _read_chain(Path(path), ())
-
-
-def _read_chain(path: Path, chain: tuple[Path, ...]) -> dict:
-    path = path.resolve()
-    if path in chain:
-        loop = " -> ".join(p.name for p in (*chain, path))
-        raise InputError(chain[-1], f"base: cycle ({loop})")
-    d = read_yaml(path)
-    d = {} if d is None else d
-    if not isinstance(d, dict):
-        raise InputError(path, "config must be a mapping of sections (model, data, loss, train)")
-    if "base" not in d:
-        return d
-    d = dict(d)
-    base = d.pop("base")
-    if not isinstance(base, str) or not base:
-        raise InputError(path, f"base: expected a file name, got {base!r}")
-    base_path = path.parent / base
-    if not base_path.is_file():
-        raise InputError(path, f"base: {base_path} not found")
-    return _merge(_read_chain(base_path, (*chain, path)), d)
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(out.get(k), dict) and (isinstance(v, dict) or v is None):
-            out[k] = _merge(out[k], v or {})
-        else:
-            out[k] = v
-    return out
-
-
 def load_config(path, overrides=(), settings=()) -> Config:
     """YAML file (and its `base:` chain) + `overrides` ('SECTION.KEY=VALUE' texts of --set, values parsed as YAML)
     + `settings` ((label, 'SECTION.KEY', value) of typed command-line options) -> validated Config. A bad value
     is an InputError naming its source: the file, `--set SECTION.KEY=VALUE`, or the option's label."""
-    path = Path(path)
+    path = resolve_config(path, "train")
     return config_with_overrides(read_config_file(path), path, overrides, settings)
 
 
 def config_with_overrides(d: dict, source, overrides=(), settings=(), parse_value=None) -> Config:
     """load_config's work on a config mapping already read (`source` names it in errors). `parse_value(raw,
-    source, key)` reads an override's value: YAML by default, `json_value` where PyYAML is missing."""
-    d = dict(d)
-    cfg = config_from_dict(d, source)
-    for text in overrides:
-        label = f"--set {text}"
-        cfg = _override(d, *_parse_override(text, label, parse_value or yaml_value), label)
-    for label, key, value in settings:
-        cfg = _override(d, key, value, label)
-    return cfg
-
-
-def yaml_value(raw: str, source: str, key: str):
-    import yaml
-
-    try:
-        return yaml.safe_load(raw)
-    except yaml.YAMLError:
-        raise InputError(source, f"{key}: value {raw!r} is not valid YAML") from None
-
-
-def json_value(raw: str, source: str, key: str):
-    """An override's value as JSON (numbers, true / false, null, lists), else the text itself (names, paths)."""
-    import json
-
-    try:
-        return json.loads(raw)
-    except ValueError:
-        return raw
-
-
-def _parse_override(text: str, source: str, parse_value) -> tuple[str, object]:
-    key, sep, raw = text.partition("=")
-    if not sep or "." not in key:
-        raise InputError(source, "expected SECTION.KEY=VALUE")
-    return key, parse_value(raw, source, key)
-
-
-def _override(d: dict, key: str, value, source: str) -> Config:
-    """Set d[section][key] = value (d was valid before) and validate the result, errors naming `source`."""
-    sec, name = key.split(".", 1)
-    d[sec] = dict(d.get(sec) or {}, **{name: value})
-    return config_from_dict(d, source)
+    source, key)` reads an override's value: YAML by default, config_tree.json_value where PyYAML is missing."""
+    return with_overrides(dict(d), overrides, settings, lambda m, label: config_from_dict(m, label or source),
+                          parse_value)
 
 
 def apply_ablations(cfg: Config, ablations) -> Config:

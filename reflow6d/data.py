@@ -45,17 +45,6 @@ class ObjectModel:
     symmetries: dict = field(default_factory=dict)
 
 
-def symmetry_transformations(model, max_sym_disc_step: float) -> list[dict]:
-    """get_symmetry_transformations of an object (anything with .info; ObjectModel), the precomputed ones where
-    `model.symmetries` holds them."""
-    pre = getattr(model, "symmetries", {})
-    if max_sym_disc_step in pre:
-        return pre[max_sym_disc_step]
-    from .metrics import get_symmetry_transformations
-
-    return get_symmetry_transformations(model.info, max_sym_disc_step)
-
-
 # ------------------------------------------------------------------------------------------------ dataset index
 def load_instances(root, split: str, obj_ids, min_visib: float) -> list[bop.Instance]:
     """Every instance of `obj_ids` in DATASET/split whose visible fraction is above `min_visib` (GDRNPP's
@@ -111,7 +100,6 @@ def object_models(root, obj_ids, n_points: int, n_regions: int, seed: int = 0) -
         models[oid] = ObjectModel(oid, pts, fps, bop.model_info(info, oid, root), lo.astype(np.float64),
                                   np.maximum(hi - lo, 1e-6).astype(np.float64))
     return models
-
 
 
 # ------------------------------------------------------------------------------------------------ crop geometry
@@ -180,7 +168,7 @@ def replace_background(rgb: np.ndarray, bg_linear: np.ndarray, flow: np.ndarray,
     rho * B(p + flow). An invalid one sends its ray nowhere on the screen (total internal reflection, a ray that
     misses the screen): what it shows does not depend on the screen, so it keeps the original image's pixel I:
         C = (1 - alpha) B + (alpha - invalid) rho B(p + flow) + invalid I."""
-    from .losses import composite_torch  # matting_render.composite's torch twin (that module needs click)
+    from .composite import composite_torch
 
     inv = np.asarray(invalid, np.float32)
     chw = lambda a: torch.from_numpy(np.ascontiguousarray(np.atleast_3d(a).transpose(2, 0, 1), np.float32))[None]  # noqa: E731
@@ -456,4 +444,3 @@ def crop_for_inference(rgb_u8: np.ndarray, bbox, input_res: int, pad_scale: floa
     img = ((img - mean) / std).transpose(2, 0, 1)
     box_wh = np.array([max(bbox[2], 1.0), max(bbox[3], 1.0)])
     return np.ascontiguousarray(img, np.float32), center, side, box_wh
-

@@ -13,15 +13,16 @@ import sys
 import time
 from pathlib import Path
 
-import click
 import numpy as np
+
+from matting_render.errors import InputError
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 def run(step: str, args: list[str], log: Path, allow_fail: bool = False) -> float:
     """Run one CLI step, streaming its output to the terminal and to a log; return seconds."""
-    click.echo(f"\n== {step}: {' '.join(args)}")
+    print(f"\n== {step}: {' '.join(args)}", flush=True)
     t0 = time.perf_counter()
     with open(log, "a") as f:
         f.write(f"\n== {step}: {' '.join(args)}\n")
@@ -32,7 +33,7 @@ def run(step: str, args: list[str], log: Path, allow_fail: bool = False) -> floa
                 sys.stdout.write(line)
         rc = proc.wait()
     if rc != 0 and not allow_fail:
-        raise click.ClickException(f"step '{step}' failed (exit {rc}); see {log}")
+        raise InputError(log, f"demo step '{step}' failed (exit {rc}); the log says why")
     return time.perf_counter() - t0
 
 
@@ -132,22 +133,16 @@ def write_report(report: Path, ctx: dict) -> Path:
     return path
 
 
-@click.command()
-@click.option("--out", "out", default="demo_out", show_default=True, type=click.Path(file_okay=False),
-              help="Working folder (dataset, run).")
-@click.option("--report", "report", default="demo_report", show_default=True, type=click.Path(file_okay=False),
-              help="Report folder (index.md and pictures).")
-@click.option("--iterations", type=int, default=1500, show_default=True, help="Training iterations.")
-@click.option("--views", type=int, default=None, help="Images per split (default: configs/demo.yaml).")
-def main(out, report, iterations, views):
-    """Run the whole pipeline on the demo dataset and write a report with pictures."""
+def run_demo(out, report, iterations: int = 1500, views: int | None = None) -> Path:
+    """The whole pipeline on the demo dataset (working folder `out`), a report with pictures in `report`; returns
+    the report's index.md."""
     out, report = Path(out), Path(report)
     out.mkdir(parents=True, exist_ok=True)
     if report.exists():
         shutil.rmtree(report)
     report.mkdir(parents=True)
     demo = Demo(out, report, out / "demo.log")
-    click.echo("== Gray-code mattes of a sphere and a bottle")
+    print("== Gray-code mattes of a sphere and a bottle", flush=True)
     t0 = time.perf_counter()
     demo.ctx["showcase"] = matte_showcase(report / "matte")
     demo.ctx["timings"]["mattes"] = time.perf_counter() - t0
@@ -155,7 +150,8 @@ def main(out, report, iterations, views):
     demo.check_mattes()
     demo.learn(iterations)
     path = write_report(report, demo.ctx)
-    click.echo(f"\nreport: {path.resolve()}  (log: {demo.log.resolve()})")
+    print(f"\nreport: {path.resolve()}  (log: {demo.log.resolve()})", flush=True)
+    return path
 
 
 class Demo:
@@ -262,5 +258,7 @@ def make_background(data: Path, textured: Path, white: Path) -> None:
     write_png(white, np.full((h, w, 3), 255, np.uint8))
 
 
-if __name__ == "__main__":
-    main()
+if __name__ == "__main__":   # `python -m reflow6d.demo` = `reflow6d demo` (make demo)
+    from reflow6d.cli import main
+
+    main(["demo", *sys.argv[1:]])

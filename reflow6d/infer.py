@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
-import json
 import os
 import re
 import sys
@@ -18,11 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from matting_render import bop
 from matting_render.errors import InputError
 
-# Checkpoint fields that name its objects (written by reflow6d.train.save_checkpoint, checked by check_objects).
-OBJECT_FIELDS = ("obj_names", "models_info", "models_info_sha256")
+from .checkpoint import OBJECT_FIELDS, canonical, models_fingerprint, read_checkpoint
+
 _UNCHECKED_WARNED: set = set()     # checkpoints already warned about (once per process)
 # Predictor(runtime=...): the ONNX export run by ONNX Runtime (CPU), or PyTorch eager (the reference, any device);
 # auto: onnx on the CPU (0.6-0.9x eager's time, bench/infer_speed.py) where onnxruntime imports, else torch
@@ -30,57 +28,6 @@ RUNTIMES = ("auto", "torch", "onnx")
 # network outputs that predict() returns or decodes the pose from (R_allo is recomputed from rot6d)
 POSE_KEYS = ("mask", "flow", "rho", "xyz", "rot6d", "site")
 ONNX_EXPORT_VERSION = 1            # part of the cache file's key: bump when the exported graph changes
-
-
-def _canonical(x):
-    """A models_info value made comparable across writers: numbers as floats rounded to 9 significant digits
-    (1 and 1.0, or last-bit noise, are the same), dict keys as strings."""
-    if isinstance(x, dict):
-        return {str(k): _canonical(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_canonical(v) for v in x]
-    if x is None or isinstance(x, (bool, str)):
-        return x
-    if isinstance(x, (int, float, np.number)):
-        return float(f"{float(x):.9g}")
-    return str(x)
-
-
-def models_fingerprint(entries: dict) -> str:
-    """sha256 (hex) of the canonical JSON (sorted keys, no spaces) of {obj_id: models_info entry}."""
-    text = json.dumps({str(int(k)): _canonical(v) for k, v in entries.items()}, sort_keys=True,
-                      separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def read_checkpoint(path, device="cpu", purpose: str = "") -> dict:
-    """torch.load of a checkpoint (tensors and plain data only), or one InputError line: torch's own messages for
-    a truncated or foreign file run over several lines and advise unsafe loading."""
-    import torch
-
-    try:
-        with warnings.catch_warnings():   # torch warns about foreign pickles before failing on them: noise here
-            warnings.simplefilter("ignore")
-            return torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # noqa: BLE001 -- truncated zip, pickle errors, foreign formats
-        raise InputError(path, f"cannot read checkpoint{purpose}: truncated, damaged or not a reflow6d checkpoint "
-                               f"({type(e).__name__})") from None
-
-
-def checkpoint_objects(root, obj_ids) -> dict:
-    """What a checkpoint stores to recognise its objects (reflow6d.train.save_checkpoint's `objects`):
-    {"obj_names": {obj_id: name} (models/objects.yaml; ids without a name left out), "models_info": {obj_id:
-    canonical models_info entry}, "models_info_sha256": models_fingerprint of those entries}."""
-    infos = bop.read_models_info(root)
-    return objects_record({int(o): bop.model_info(infos, o, root) for o in obj_ids}, bop.object_names(root), obj_ids)
-
-
-def objects_record(infos: dict, names: dict, obj_ids) -> dict:
-    """checkpoint_objects from models_info entries ({obj_id: entry}) and names ({obj_id: name}) already read (a
-    pack stores them)."""
-    entries = {int(o): _canonical(infos[int(o)]) for o in obj_ids}
-    return {"obj_names": {o: names[o] for o in entries if o in names}, "models_info": entries,
-            "models_info_sha256": models_fingerprint(entries)}
 
 
 def _entry_diff(a: dict, b: dict) -> list[str]:
@@ -305,7 +252,7 @@ class Predictor:
         if missing:
             raise InputError(models_info_path, f"lacks object(s) {missing} of {ck} (trained on {self.obj_ids}; "
                                                f"this file has {sorted(infos)})")
-        here = {o: _canonical(infos[o]) for o in self.obj_ids}
+        here = {o: canonical(infos[o]) for o in self.obj_ids}
         if models_fingerprint(here) != self.objects["models_info_sha256"]:
             stored = self.objects.get("models_info", {})
             diffs = [f"obj {o}: {', '.join(_entry_diff(stored[o], here[o]))}" for o in self.obj_ids

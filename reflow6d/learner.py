@@ -43,7 +43,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def pack_config(pack, overrides=(), settings=()):
     """The config a pack was made with, `overrides` (--set texts, JSON values) and `settings` applied."""
-    from .config import config_with_overrides, json_value
+    from matting_render.config_tree import json_value
+
+    from .config import config_with_overrides
 
     return config_with_overrides(pack.meta["config"], pack.path, overrides, settings, parse_value=json_value)
 

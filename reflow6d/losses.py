@@ -6,7 +6,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .config import LossConfig
+from .composite import composite_torch
+from .config import LossConfig, loss_term_applies
 from .geometry import rotation_angle_deg
 
 
@@ -15,27 +16,13 @@ def _masked_l1(pred, gt, m):
     return (torch.abs(pred - gt) * m).sum() / m.sum().clamp_min(1.0)
 
 
-def composite_torch(background, flow, rho, mask):
-    """matting_render.composite.composite in torch, differentiable (bilinear grid_sample, border replicated),
-    same argument order and units: background (B,3,h,w), flow (B,2,h,w) in pixels of these maps, rho and mask
-    (B,1,h,w). C = (1 - m) B + m rho B(p + flow)."""
-    _, _, h, w = background.shape
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=background.dtype, device=background.device),
-                            torch.arange(w, dtype=background.dtype, device=background.device), indexing="ij")
-    # align_corners=False: pixel u maps to (2u + 1) / w - 1
-    look_at = torch.stack([xs, ys])[None] + flow
-    grid = torch.stack([(2 * look_at[:, 0] + 1) / w - 1, (2 * look_at[:, 1] + 1) / h - 1], dim=-1)
-    look = F.grid_sample(background, grid, mode="bilinear", padding_mode="border", align_corners=False)
-    return (1 - mask) * background + mask * rho * look
-
-
 class PoseLossContext:
     """Per-object constants the rotation loss needs: model points in metres (GDRNPP's PyPMLoss) and the rotations
     of the symmetry set (continuous symmetries sampled as GDR-Net's sym_infos, max_sym_disc_step)."""
 
     def __init__(self, models: list, max_sym_disc_step: float, device="cpu"):
         """`models`: one per object index, with .points (mm) and .info (reflow6d.data.ObjectModel)."""
-        from .data import symmetry_transformations
+        from .metrics import symmetry_transformations
 
         self.points = torch.stack([torch.as_tensor(m.points / POINTS_UNIT, dtype=torch.float32)
                                    for m in models]).to(device)
@@ -80,17 +67,16 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig, ctx: PoseLossContext
     terms = {}
     m, valid = batch["mask"], batch["valid"]
 
+    maps = {k for k in ("flow", "rho", "xyz") if k in out}
+
     def add(name, weight, fn):
-        if weight:
+        if weight and loss_term_applies(name, maps, cfg):
             terms[name] = weight * fn()
 
     add("mask", cfg.mask, lambda: torch.abs(out["mask"] - m).mean())
-    if "flow" in out:
-        add("flow", cfg.flow, lambda: _masked_l1(out["flow"], batch["flow"], valid))
-    if "rho" in out:
-        add("rho", cfg.rho, lambda: _masked_l1(out["rho"], batch["rho"], m))
-    if "xyz" in out:
-        add("xyz", cfg.xyz, lambda: _masked_l1(out["xyz"], batch["xyz"], batch["xyz_valid"]))
+    add("flow", cfg.flow, lambda: _masked_l1(out["flow"], batch["flow"], valid))
+    add("rho", cfg.rho, lambda: _masked_l1(out["rho"], batch["rho"], m))
+    add("xyz", cfg.xyz, lambda: _masked_l1(out["xyz"], batch["xyz"], batch["xyz_valid"]))
     has_lab = batch["xyz_valid"][:, 0] > 0
 
     def region():
@@ -102,13 +88,13 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig, ctx: PoseLossContext
     add("rot", cfg.rot, lambda: _point_matching(R_pred, batch["R"], batch["obj_index"], ctx))
     add("centroid", cfg.centroid, lambda: torch.abs(out["site"][:, :2] - batch["site"][:, :2]).mean())
     add("z", cfg.z, lambda: torch.abs(out["site"][:, 2] - batch["site"][:, 2]).mean())
-    if not cfg.no_composite and "flow" in out and "rho" in out:
-        def comp():
-            c_pred = composite_torch(batch["bg"], out["flow"], out["rho"], out["mask"])
-            c_gt = composite_torch(batch["bg"], batch["flow"], batch["rho"], m)
-            return _masked_l1(c_pred, c_gt, valid)
 
-        add("composite", cfg.composite, comp)
+    def comp():
+        c_pred = composite_torch(batch["bg"], out["flow"], out["rho"], out["mask"])
+        c_gt = composite_torch(batch["bg"], batch["flow"], batch["rho"], m)
+        return _masked_l1(c_pred, c_gt, valid)
+
+    add("composite", cfg.composite, comp)
     terms["total"] = sum(terms.values()) if terms else torch.zeros((), device=m.device)
     return terms
 

@@ -12,22 +12,19 @@ import math
 
 import numpy as np
 
+from matting_render import geometry
+
+
 # ---------------------------------------------------------------------------------------------------- helpers
-# bop_toolkit_lib.misc's transform_pts_Rt / project_pts. matting_render.geometry has the same two lines (transform,
-# project_posed), but it imports scipy at module level and this module must import without scipy: the learner
-# machine (docs/MODEL.md, "The learner on a GPU") scores from a packed file with torch, numpy and OpenCV only.
-
-
+# bop_toolkit_lib.misc's transform_pts_Rt / project_pts, by bop_toolkit's names and argument order
 def transform_pts(pts, R, t) -> np.ndarray:
     """x = R X + t for each row of pts (n, 3)."""
-    R, t = np.asarray(R, np.float64).reshape(3, 3), np.asarray(t, np.float64).reshape(1, 3)
-    return np.asarray(pts, np.float64) @ R.T + t
+    return geometry.transform(pts, R, t)
 
 
 def project_pts(pts, K, R, t) -> np.ndarray:
     """Pixel coordinates (n, 2) of model points; pixel centres at integers, exactly K @ x (OpenCV / BOP)."""
-    uvw = transform_pts(pts, R, t) @ np.asarray(K, np.float64).reshape(3, 3).T
-    return uvw[:, :2] / uvw[:, 2:3]
+    return geometry.project_posed(K, R, t, pts)
 
 
 def depth_to_dist(depth, K) -> np.ndarray:
@@ -217,7 +214,6 @@ def get_symmetry_transformations(model_info: dict, max_sym_disc_step: float = 0.
     sampled at i * 2 pi / ceil(pi / max_sym_disc_step), i = 0.. (identity included); every discrete one composed
     with every continuous sample: R = R_c R_d, t = R_c t_d + t_c.
     """
-    from matting_render import geometry  # scipy: a pack stores these transformations, the learner needs none
 
     trans_disc = [{"R": np.eye(3), "t": np.zeros((3, 1))}]
     for sym in model_info.get("symmetries_discrete", []) or []:
@@ -345,3 +341,12 @@ def recall(groups: list[dict], threshold: float) -> tuple[float, int, int]:
 def average_recall(groups: list[dict], thresholds) -> float:
     """Mean of the pooled recalls over the thresholds (area under the recall curve, as BOP19)."""
     return float(np.mean([recall(groups, th)[0] for th in thresholds]))
+
+
+def symmetry_transformations(model, max_sym_disc_step: float) -> list[dict]:
+    """get_symmetry_transformations of an object (anything with .info; ObjectModel), the precomputed ones where
+    `model.symmetries` holds them."""
+    pre = getattr(model, "symmetries", {})
+    if max_sym_disc_step in pre:
+        return pre[max_sym_disc_step]
+    return get_symmetry_transformations(model.info, max_sym_disc_step)

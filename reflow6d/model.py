@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from matting_render.errors import InputError
 
 from . import geometry
-from .config import BACKBONE_STRIDE, ModelConfig
+from .config import BACKBONE_STRIDE, ModelConfig, predicted_maps
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -338,16 +338,14 @@ class PatchPnP(nn.Module):
 
 
 # ------------------------------------------------------------------------------------------------ layouts
+MAP_CHANNELS = {"xyz": 3, "flow": 2, "rho": 1}
+
+
 def head_layout(cfg: ModelConfig) -> dict[str, int]:
-    """Per-sample head outputs, in channel order: {name: channels} (a class-aware head has these per object)."""
-    lay = {"mask": 1}
-    if cfg.mode == "geometric":
-        lay["xyz"] = 3
-    else:
-        if cfg.use_flow:
-            lay["flow"] = 2
-        if cfg.use_rho:
-            lay["rho"] = 1
+    """Per-sample head outputs, in channel order: {name: channels} (a class-aware head has these per object); the
+    maps are config.predicted_maps'."""
+    maps = predicted_maps(cfg)
+    lay = {"mask": 1, **{k: c for k, c in MAP_CHANNELS.items() if k in maps}}
     lay["regions"] = cfg.n_regions + 1   # channel 0: background
     return lay
 

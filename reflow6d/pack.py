@@ -31,7 +31,6 @@ from .data import CropDataset, CropRecord, ObjectModel, dzi_crop, region_labels,
 
 FORMAT = "reflow6d-pack/1"
 MARGIN = 2          # window pixels beyond the farthest crop pixel: bilinear lookups and rounding stay inside
-RGB_CODECS = ("png", "jpeg")
 JPEG_QUALITY = 95
 # config keys whose value shaped what was packed: training from the pack must use the same (dzi_*: at most)
 PACK_KEYS = (("data", "split"), ("data", "input_res"), ("data", "pad_scale"), ("data", "bbox_type"),
@@ -172,8 +171,8 @@ class Pack:
         return sorted(out)
 
     def objects_record(self, obj_ids) -> dict:
-        """reflow6d.infer.checkpoint_objects of the packed dataset for `obj_ids`."""
-        from .infer import objects_record
+        """reflow6d.checkpoint.checkpoint_objects of the packed dataset for `obj_ids`."""
+        from .checkpoint import objects_record
 
         return objects_record(self.models_info, self.names, obj_ids)
 

@@ -16,13 +16,13 @@ from matting_render import bop
 from matting_render.errors import InputError
 
 from . import pack as P
-from .config import Config
+from .config import RGB_CODECS, Config
 
 
 def _objects(ds, root, obj_ids, steps) -> tuple[dict, dict]:
     """(arrays, meta part) of the objects: surface samples, region centres, box, mesh, symmetries per step; the
     models_info entries and names as the dataset has them."""
-    from .data import symmetry_transformations
+    from .metrics import symmetry_transformations
 
     arrays = {}
     for j, o in enumerate(obj_ids):
@@ -72,7 +72,8 @@ def _test_part(root, split: str, cfg: Config, obj_ids, codec: str, targets_filen
     BOP scores read (GT, gt_info, K, width, depth)."""
     from matting_render.io import read_image
 
-    from .evaluate import _image_view, _image_width, load_targets, target_boxes
+    from .boxes import target_boxes
+    from .scoring import image_view, image_width, load_targets
 
     scenes = bop.read_split(root, split)
     targets, source = load_targets(root, split, scenes, targets_filename)
@@ -81,7 +82,7 @@ def _test_part(root, split: str, cfg: Config, obj_ids, codec: str, targets_filen
     rows, rgb, job_ids, images, depth = [], [], [], [], []
     for (scene_id, im_id) in sorted({(t["scene_id"], t["im_id"]) for t in targets}):
         sc = scenes[scene_id]
-        image = _image_view(sc, im_id, {}, camera, _image_width(camera), False, -1.0)
+        image = image_view(sc, im_id, {}, camera, image_width(camera), False, -1.0)
         p = bop.image_path(sc.dir, "depth", im_id)
         depth.append(np.fromfile(p, np.uint8) if p.is_file() else np.zeros(0, np.uint8))
         images.append({"scene_id": scene_id, "im_id": im_id, "gts": sc.gt[im_id], "gt_info": sc.gt_info.get(im_id, []),
@@ -104,7 +105,7 @@ def _test_part(root, split: str, cfg: Config, obj_ids, codec: str, targets_filen
               "test_depth": np.concatenate(depth) if depth else np.zeros(0, np.uint8),
               "test_depth_ends": P.ends_of([len(d) for d in depth])}
     meta = {"split": split, "n": len(rows), "targets": targets, "targets_source": source, "boxes": boxes,
-            "images": images, "image_width": _image_width(camera)}
+            "images": images, "image_width": image_width(camera)}
     return arrays, meta
 
 
@@ -115,12 +116,12 @@ def write_pack(root, cfg: Config, out, obj_specs=(), test_split: str = "test", c
     from matting_render.io import atomic_target
 
     from .data import BOPMatteDataset
-    from .evaluate import _jsonable
     from .metrics import MAX_SYM_DISC_STEP
     from .model import input_normalisation
+    from .report import jsonable
 
-    if codec not in P.RGB_CODECS:
-        raise InputError("--rgb", f"unknown codec {codec!r} (one of {', '.join(P.RGB_CODECS)})")
+    if codec not in RGB_CODECS:
+        raise InputError("--rgb", f"unknown codec {codec!r} (one of {', '.join(RGB_CODECS)})")
     if cfg.model.n_regions > 255:
         raise InputError("model.n_regions", f"{cfg.model.n_regions}: a pack stores region labels as uint8 (<= 255)")
     root = Path(root)
@@ -136,7 +137,7 @@ def write_pack(root, cfg: Config, out, obj_specs=(), test_split: str = "test", c
     meta = {"dataset": root.name, "config": cfg.to_dict(), "obj_ids": obj_ids, "objects": objects,
             "sym_steps": steps, "rgb": codec, "train": {"split": cfg.data.split, "n": len(ds)}, "test": test_meta}
     arrays["format"] = np.array(P.FORMAT)
-    arrays["meta"] = np.frombuffer(json.dumps(_jsonable(meta)).encode(), np.uint8)
+    arrays["meta"] = np.frombuffer(json.dumps(jsonable(meta)).encode(), np.uint8)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_target(out) as tmp, open(tmp, "wb") as f:

@@ -1,9 +1,9 @@
-"""`reflow6d predict`: 6D poses of the boxed objects in one RGB image, as a JSON file and an overlay PNG."""
+"""`reflow6d predict`'s work (the command is in reflow6d.commands): 6D poses of the boxed objects in one RGB image,
+as a JSON file and an overlay PNG."""
 from __future__ import annotations
 
 from pathlib import Path
 
-import click
 import numpy as np
 
 from matting_render import bop
@@ -41,7 +41,7 @@ def parse_bbox(text: str) -> list[float]:
 def check_box(box, width: int, height: int, where) -> None:
     """Refuse a box outside the image, or overlapping it by under MIN_BOX_PX pixels either way (the network would
     see padding only and still return a pose): one InputError naming `where` (--bbox, the detections file)."""
-    from .evaluate import clip_box
+    from .boxes import clip_box
 
     inside = clip_box(box, width, height)
     shown = ",".join(f"{float(v):g}" for v in box)
@@ -61,7 +61,7 @@ def _jobs(bbox, detections, obj, predictor_objs) -> list[tuple[int, list, float 
                 raise InputError("--obj", f"needed with --bbox: the checkpoint has objects {predictor_objs}")
             obj = predictor_objs[0]
         return [(int(obj), parse_bbox(bbox), None)]
-    from .evaluate import load_detections
+    from .boxes import load_detections
 
     dets = load_detections(detections)
     images = {(d["scene_id"], d["im_id"]) for d in dets}
@@ -74,33 +74,12 @@ def _jobs(bbox, detections, obj, predictor_objs) -> list[tuple[int, list, float 
     return jobs
 
 
-@click.command("predict")
-@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Trained ReFlow6D checkpoint (.pt).")
-@click.option("--image", required=True, type=click.Path(dir_okay=False, path_type=Path), help="RGB image.")
-@click.option("--camera", required=True, type=click.Path(dir_okay=False, path_type=Path),
-              help="Intrinsics: BOP camera.json (fx, fy, cx, cy) or {\"cam_K\": [9 numbers]}.")
-@click.option("--bbox", default=None,
-              help=f"One box x,y,w,h in pixels (with --obj unless the model has one object); it must overlap the "
-                   f"image by at least {MIN_BOX_PX} px each way.")
-@click.option("--detections", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="BOP detections JSON of this image (bbox, category_id, score).")
-@click.option("--obj", type=int, default=None, help="Object id of --bbox, or a filter on --detections.")
-@click.option("--models-info", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="The dataset's models_info.json: the checkpoint's objects are checked against it (ids and "
-                   "models_info entries) and each object's 3D box is drawn. Without it nothing can be checked "
-                   "(the image alone does not say which objects it shows) and the model axes are drawn.")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Output folder: poses.json and overlay.png.")
-@click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
-@click.option("--runtime", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
-              help="onnx: the network exported to ONNX (on first use, into CHECKPOINT.<hash>.onnx beside the "
-                   "checkpoint) and run by ONNX Runtime, CPU only; torch: PyTorch eager; auto: onnx on the CPU, "
-                   "else torch. Outputs agree to 1e-4; onnx is the faster on the CPU (bench/infer_speed.py).")
-def predict_cmd(checkpoint, image, camera, bbox, detections, obj, models_info, out, device, runtime):
-    """Estimate the 6D pose (R, t in mm, OpenCV camera) of each boxed object in one RGB image."""
-    from .evaluate import BLUE, draw_boxes
+def predict_image(checkpoint, image, camera, bbox, detections, obj, models_info, out, device="cpu",
+                  runtime="auto") -> tuple[Path, int, Path]:
+    """6D poses (R, t in mm, OpenCV camera) of each boxed object in one RGB image (`reflow6d predict`): writes
+    OUT/poses.json and OUT/overlay.png; returns (poses.json, number of poses, overlay.png)."""
     from .infer import Predictor
+    from .report import BLUE, draw_boxes
 
     K = read_camera(camera)
     rgb = read_image(image)
@@ -134,7 +113,7 @@ def predict_cmd(checkpoint, image, camera, bbox, detections, obj, models_info, o
                                     "convention": "x_cam = R x_model + t, OpenCV camera, R row-major",
                                     "poses": poses})
     write_png(out / "overlay.png", img)
-    click.echo(f"wrote {out / 'poses.json'} ({len(poses)} poses) and {out / 'overlay.png'}")
+    return out / "poses.json", len(poses), out / "overlay.png"
 
 
 def draw_axes(img, K, poses, length: float = 30.0):

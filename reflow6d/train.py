@@ -11,7 +11,6 @@ without matplotlib.
 from __future__ import annotations
 
 import csv
-import itertools
 import math
 import os
 import random
@@ -22,7 +21,9 @@ from pathlib import Path
 from matting_render import io
 from matting_render.errors import InputError
 
+from .checkpoint import save_checkpoint
 from .config import Config, apply_ablations, load_config  # noqa: F401 -- apply_ablations, load_config: re-exported
+from .stream import DataStream, make_loader
 
 
 def lr_factor(it: int, total: int, warmup_iters: int, warmup_factor: float, anneal_point: float) -> float:
@@ -63,102 +64,6 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
-
-
-def _make_loader(ds, tc, world: int, data_root, device=None):
-    """(loader, sampler): shuffled full batches; one process's share of the set under DDP. With data.num_workers,
-    worker processes (kept across epochs) prepare batches while the device steps; each draws its own
-    augmentation stream (CropDataset.rng: seeded from the worker's torch seed). Page-locked batches on CUDA."""
-    import torch
-
-    if world > 1:
-        sampler = torch.utils.data.distributed.DistributedSampler(ds, shuffle=True, seed=tc.seed)
-    else:
-        sampler = torch.utils.data.RandomSampler(ds, replacement=len(ds) < tc.batch_size,
-                                                 num_samples=max(len(ds), tc.batch_size),
-                                                 generator=torch.Generator().manual_seed(tc.seed))
-    workers = ds.cfg.num_workers
-    sampler = _SkippingSampler(sampler)
-    loader = torch.utils.data.DataLoader(ds, batch_size=tc.batch_size, sampler=sampler, drop_last=True,
-                                         num_workers=workers, persistent_workers=workers > 0,
-                                         pin_memory=getattr(device, "type", "cpu") == "cuda")
-    if len(loader) == 0:  # DistributedSampler splits the set: each process needs one full batch
-        raise InputError(data_root, f"{len(ds)} instances are fewer than {world} process(es) x batch "
-                                    f"{tc.batch_size}; lower train.batch_size")
-    return loader, sampler
-
-
-class _SkippingSampler:
-    """The loader's sampler, whose next epoch may begin `skip` indices in: a resumed run continues the epoch it
-    was checkpointed in instead of starting a new one (or replaying the first)."""
-
-    def __init__(self, base):
-        self.base, self.skip = base, 0
-
-    def __iter__(self):
-        skip, self.skip = self.skip, 0
-        yield from itertools.islice(self.base, skip, None)
-
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def set_epoch(self, epoch: int) -> None:
-        if hasattr(self.base, "set_epoch"):
-            self.base.set_epoch(epoch)
-
-
-class DataStream:
-    """Batches forever, epoch after epoch (reshuffled), with a state a checkpoint stores: the epoch, the batches
-    drawn in it, the shuffling generator as the epoch began, the augmentation generator and torch's. Restored, a
-    killed run draws exactly the batches the uninterrupted run would have (one process, data.num_workers 0; with
-    worker processes or DDP the order of the instances is restored and the augmentation streams start anew)."""
-
-    def __init__(self, loader, sampler: _SkippingSampler):
-        self.loader, self.sampler = loader, sampler
-        self.epoch, self.in_epoch = 0, 0
-        self._epoch_start = None       # the shuffling generator's state when this epoch's order was drawn
-        self._torch_state = None       # to set once the resumed epoch's loader iterator exists
-
-    def _generator(self):
-        return getattr(self.sampler.base, "generator", None)
-
-    def __iter__(self):
-        import torch
-
-        while True:
-            self.sampler.set_epoch(self.epoch)
-            gen = self._generator()
-            self._epoch_start = gen.get_state().clone() if gen is not None else None
-            batches = iter(self.loader)     # draws the loader's base seed from torch's generator
-            if self._torch_state is not None:
-                torch.set_rng_state(self._torch_state)
-                self._torch_state = None
-            for batch in batches:
-                self.in_epoch += 1
-                yield batch
-            self.epoch, self.in_epoch = self.epoch + 1, 0
-
-    def state(self) -> dict:
-        import torch
-
-        ds = self.loader.dataset
-        st = {"epoch": self.epoch, "in_epoch": self.in_epoch, "batch_size": self.loader.batch_size,
-              "torch": torch.get_rng_state()}
-        if self._epoch_start is not None:
-            st["sampler"] = self._epoch_start
-        if self.loader.num_workers == 0 and getattr(ds, "_rng", None) is not None:
-            st["augment"] = ds.rng.bit_generator.state
-        return st
-
-    def restore(self, st: dict) -> None:
-        self.epoch, self.in_epoch = int(st["epoch"]), int(st["in_epoch"])
-        self.sampler.skip = self.in_epoch * int(st["batch_size"])
-        gen = self._generator()
-        if gen is not None and "sampler" in st:
-            gen.set_state(st["sampler"])
-        if "augment" in st and self.loader.num_workers == 0:
-            self.loader.dataset.rng.bit_generator.state = st["augment"]
-        self._torch_state = st["torch"]
 
 
 @dataclass
@@ -210,7 +115,7 @@ def _build(data_root, obj_specs, cfg: Config, device, rank: int, world: int, ckp
 
     tc = cfg.train
     ds, obj_ids = _dataset(data_root, obj_specs, cfg, pack)
-    loader, sampler = _make_loader(ds, tc, world, data_root, device)
+    loader, sampler = make_loader(ds, tc, world, data_root, device)
     layout = torch.channels_last if tc.channels_last else torch.contiguous_format
     model = ReFlow6D(cfg.model, cfg.data.input_res, len(obj_ids), [ds.models[o].xyz_min for o in obj_ids],
                      [ds.models[o].xyz_size for o in obj_ids]).to(device, memory_format=layout)
@@ -244,34 +149,6 @@ def _write_run_config(out_dir: Path, cfg: Config) -> None:
         tmp.write_text(text)
 
 
-# ------------------------------------------------------------------------------------------------ checkpoints
-def save_checkpoint(path, model, cfg: Config, obj_ids, iteration, optimizer=None, scheduler=None,
-                    objects: dict | None = None, stream: DataStream | None = None, ema=None,
-                    extra: dict | None = None) -> None:
-    """`objects`: reflow6d.infer.checkpoint_objects(dataset root, obj_ids), the object names and models_info
-    fingerprint that `evaluate` / `predict` check a dataset against (None: not stored, the checkpoint cannot be
-    checked). `stream`: the training data's position and generators, for an exact --resume. `ema`: the
-    AveragedModel of the weights (train.ema), resumed with them. `extra`: more keys (best.pt: its validation)."""
-    import torch
-
-    from .data import T_UNIT
-    from .infer import OBJECT_FIELDS
-
-    state = {"format": "reflow6d/1", "config": cfg.to_dict(), "obj_ids": list(obj_ids),
-             "state_dict": model.state_dict(), "iteration": int(iteration), "t_unit": T_UNIT}
-    state.update({k: objects[k] for k in OBJECT_FIELDS if k in (objects or {})})
-    if optimizer is not None:
-        state["optimizer"] = optimizer.state_dict()
-        state["scheduler"] = scheduler.state_dict()
-    if stream is not None:
-        state["data_stream"] = stream.state()
-    if ema is not None:
-        state["ema_state_dict"] = ema.state_dict()
-    state.update(extra or {})
-    with io.atomic_target(path) as tmp:
-        torch.save(state, tmp)
-
-
 # keys a resumed run may change: how long, where and how fast it runs, and how the network was first initialised
 RESUME_MAY_CHANGE = {("train", "iterations"), ("train", "device"), ("train", "log_every"), ("train", "ckpt_every"),
                      ("train", "amp"), ("train", "channels_last"), ("data", "num_workers"), ("data", "cache"),
@@ -296,7 +173,7 @@ def config_changes(trained: dict, now: dict) -> tuple[str, str] | None:
 def _resume(run: _Run, csv_path: Path) -> int:
     """Model, optimiser and schedule from run.ckpt_path; log rows after it dropped. Returns its iteration."""
 
-    from .infer import read_checkpoint
+    from .checkpoint import read_checkpoint
 
     st = read_checkpoint(run.ckpt_path, run.device, " to resume")
     if list(st.get("obj_ids", [])) != list(run.obj_ids):
@@ -481,7 +358,7 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
     writes out_dir/{last.pt, log.csv, curves.png, config.yaml}. `stop_at`: stop after that iteration of the
     train.iterations schedule (a later `resume` continues it, as if never stopped). Returns {"iteration",
     "checkpoint", "last": last logged row}."""
-    from .infer import checkpoint_objects
+    from .checkpoint import checkpoint_objects
     from .pack import is_pack, read_pack
 
     out_dir = Path(out_dir)

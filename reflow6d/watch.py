@@ -9,6 +9,7 @@
 """
 from __future__ import annotations
 
+import copy
 import csv
 from pathlib import Path
 
@@ -30,13 +31,9 @@ class Validator:
     def score(self, model, cfg, obj_ids) -> dict:
         from .infer import Predictor
 
-        was_training = model.training
-        model.eval()
-        try:
-            predictor = Predictor(model, cfg, obj_ids, self.device, runtime="torch")
-            result = self.test.score(self.test.estimates([predictor], progress=False), vsd=True, progress=False)
-        finally:
-            model.train(was_training)
+        # a copy: the predictor switches its network to eval mode and NHWC, which must not touch the run's
+        predictor = Predictor(copy.deepcopy(model), cfg, obj_ids, self.device, runtime="torch")
+        result = self.test.score(self.test.estimates([predictor], progress=False), vsd=True, progress=False)
         return {"AR": result["AR"], "ADD(-S) 0.1d": result["ADD(-S)"]["0.1"],
                 "re_median_deg": result["re_deg"]["median"], "te_median_mm": result["te_mm"]["median"],
                 "targets": result["n_targets"]}
@@ -145,7 +142,7 @@ def _grey(x) -> np.ndarray:
 
 class Watch:
     """Validation (val.csv, best.pt), the EMA's scores beside the raw weights, and TensorBoard, for one run (rank
-    0). `save_best(weights_module, iteration, scores)` writes best.pt (train.save_checkpoint without optimiser)."""
+    0). `save_best(weights_module, iteration, scores)` writes best.pt (checkpoint.save_checkpoint without optimiser)."""
 
     def __init__(self, out_dir, cfg, start: int, validator: Validator | None, ema, save_best):
         self.cfg, self.validator, self.ema, self.save_best = cfg, validator, ema, save_best

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from matting_render.tools.composite import composite, psnr, ssim
-from reflow6d.losses import composite_torch
+from reflow6d.composite import composite_torch
 
 
 def _torch_composite(background, flow, rho, mask):

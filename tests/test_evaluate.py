@@ -16,12 +16,10 @@ from matting_render.geometry import rotation_about
 from matting_render.io import write_json, write_png
 from reflow6d import metrics as M
 from reflow6d.bop_results import read_results, results_filename, write_results
+from reflow6d.boxes import load_detections
 from reflow6d.commands import evaluate_cmd
-from reflow6d.evaluate import (
-    evaluate_estimates,
-    load_detections,
-    markdown_table,
-)
+from reflow6d.report import markdown_table
+from reflow6d.scoring import evaluate_estimates
 
 W, H = 160, 120
 K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
@@ -296,7 +294,7 @@ def test_evaluate_command_on_detections(bop, tmp_path, oracle):
 
 
 def test_predict_command(bop, tmp_path, oracle):
-    from reflow6d.predict import predict_cmd
+    from reflow6d.commands import predict_cmd
 
     root, _ = bop
     sd = root / "test" / "000000"
@@ -328,9 +326,10 @@ def test_predict_command(bop, tmp_path, oracle):
 
 def test_evaluate_checkpoint_with_the_real_predictor(bop, tmp_path):
     """End to end through reflow6d.infer with an untrained network: every file is written, numbers are valid."""
+    from reflow6d.checkpoint import save_checkpoint
     from reflow6d.evaluate import evaluate_checkpoint
     from reflow6d.model import ReFlow6D
-    from reflow6d.train import load_config, save_checkpoint
+    from reflow6d.train import load_config
 
     root, _ = bop
     cfg = load_config("configs/reflow6d.yaml", ["data.input_res=64", "model.head_channels=32"])
@@ -346,7 +345,7 @@ def test_evaluate_checkpoint_with_the_real_predictor(bop, tmp_path):
 
 # ------------------------------------------------------------------------------------------------- boxes
 def test_clip_box_and_iou():
-    from reflow6d.evaluate import box_iou, clip_box
+    from reflow6d.boxes import box_iou, clip_box
 
     assert clip_box([10, 20, 30, 40], W, H) == [10, 20, 30, 40]
     assert clip_box([-5, 100, 20, 40], W, H) == [0, 100, 15, 20]
@@ -357,7 +356,7 @@ def test_clip_box_and_iou():
 
 
 def test_jitter_box_follows_its_definition():
-    from reflow6d.evaluate import box_draws, jitter_box
+    from reflow6d.boxes import box_draws, jitter_box
 
     box = [10.0, 20.0, 41.0, 31.0]
     assert jitter_box(box, 0.0, box_draws(0, 0, 0, 0)) == box
@@ -373,14 +372,14 @@ def test_jitter_box_follows_its_definition():
 
 def _targets(root):
     from matting_render import bop as B
-    from reflow6d.evaluate import load_targets
+    from reflow6d.scoring import load_targets
 
     scenes = B.read_split(root, "test")
     return scenes, load_targets(root, "test", scenes)[0]
 
 
 def test_target_boxes_noise_zero_is_gt_and_noise_is_seeded(bop):
-    from reflow6d.evaluate import target_boxes
+    from reflow6d.boxes import target_boxes
 
     root, _ = bop
     scenes, targets = _targets(root)
@@ -467,9 +466,9 @@ SMALL = ["data.input_res=64", "model.head_channels=32"]
 
 def _save(path, obj_ids=(1, 2), root=None):
     """An untrained checkpoint; with `root`, it records the objects of that dataset (as training does)."""
-    from reflow6d.infer import checkpoint_objects
+    from reflow6d.checkpoint import checkpoint_objects, save_checkpoint
     from reflow6d.model import ReFlow6D
-    from reflow6d.train import load_config, save_checkpoint
+    from reflow6d.train import load_config
 
     cfg = load_config("configs/reflow6d.yaml", SMALL)
     objects = checkpoint_objects(root, obj_ids) if root is not None else None

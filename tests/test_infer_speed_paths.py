@@ -94,7 +94,8 @@ def test_predict_gives_the_same_poses_and_maps_with_either_runtime():
 
 
 def _save(path, seed=0):
-    from reflow6d.train import load_config, save_checkpoint
+    from reflow6d.checkpoint import save_checkpoint
+    from reflow6d.train import load_config
 
     cfg = load_config(REPO / "configs" / "reflow6d.yaml", SMALL)
     torch.manual_seed(seed)

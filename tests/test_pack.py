@@ -18,7 +18,7 @@ from reflow6d.config import Config
 from reflow6d.model import IMAGENET_STD
 from reflow6d.pack import PackedDataset, read_pack
 from reflow6d.packer import write_pack
-from reflow6d.train import _make_loader
+from reflow6d.stream import make_loader
 
 REPO = Path(__file__).resolve().parent.parent
 NORM = ((0.485, 0.456, 0.406), IMAGENET_STD)
@@ -106,12 +106,6 @@ def test_crops_that_shrink_the_image_come_from_a_resampled_window(dataset, tmp_p
             assert torch.equal(a[k], b[k]), k
 
 
-def test_the_pack_command_offers_the_codecs_the_pack_knows():
-    from reflow6d import commands, pack
-
-    assert commands.RGB_CODECS == pack.RGB_CODECS
-
-
 def test_size_of_the_demo_scale_pack(packed):
     # 6 windows + 3 test crops + two 10-vertex meshes; the demo dataset's numbers are in docs/MODEL.md
     assert packed.stat().st_size < 400_000
@@ -125,7 +119,7 @@ def test_loader_workers_draw_their_own_streams_reproducibly(packed, dataset):
         ds = PackedDataset(read_pack(packed), [1, 2], cfg, NORM)
         ds.rng.random()                                     # a generator the main process already used
         torch.manual_seed(5)
-        loader, _ = _make_loader(ds, tc, 1, packed)
+        loader, _ = make_loader(ds, tc, 1, packed)
         assert loader.persistent_workers and loader.num_workers == 2
         runs.append(torch.cat([b["center"] for b in loader]))
     assert torch.equal(runs[0], runs[1])                     # the same seed, the same jitter

@@ -14,10 +14,9 @@ LIBRARY = sorted(p for pkg in PACKAGES for p in (REPO / pkg).rglob("*.py"))
 MAX_FUNCTION_LINES = 80
 MAX_MODULE_LINES = 500
 # reflow6d's part of issue 26 (points 4 and 6) is in hand elsewhere: what it still has to remove is named here
-KNOWN_LONG_MODULES = {"reflow6d/evaluate.py", "reflow6d/train.py"}
-KNOWN_CYCLES = {frozenset({"reflow6d.data", "reflow6d.losses"})}    # data.py <-> losses.py, issue 26 point 4
-CLICK_MODULES = {"matting_render/cli.py", "matting_render/commands.py", "reflow6d/cli.py", "reflow6d/commands.py",
-                 "reflow6d/predict.py", "reflow6d/demo.py"}   # the last two: reflow6d's commands not yet moved
+KNOWN_LONG_MODULES: set = set()
+KNOWN_CYCLES: set = set()
+CLICK_MODULES = {"matting_render/cli.py", "matting_render/commands.py", "reflow6d/cli.py", "reflow6d/commands.py"}
 
 
 def _functions(path):
