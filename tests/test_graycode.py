@@ -408,3 +408,91 @@ def test_clean_frames_have_zero_noise_and_decode_as_before():
     m = decode(man, frames, mask=np.ones((30, 40), bool))
     assert m.valid.all()
     np.testing.assert_allclose(m.flow, flow, atol=1e-5)
+
+
+# --- every precision (issue 27, item 10): flow_coarse.exr and uncertainty.exr, docs/FORMATS.md -----------------
+def beyond_precision(m, flow):
+    """Decoded pixels whose landing point misses the truth by more than the stated precision on either axis."""
+    return m.decoded & (np.abs(m.coarse_flow - flow) > m.precision).any(-1)
+
+
+@pytest.mark.parametrize("texel, noise, floor", [(1, 0.05, 0.9), (1, 0.15, 0.6), (2, 0.1, 0.95)])
+def test_blurred_capture_decodes_coarse_with_honest_precision(texel, noise, floor):
+    """Blur 1.5 px leaves 1-px texels no valid pixel (their finest bit keeps 6 % of its contrast), but the bits
+    above it give the landing point to a few px: most of the screen comes out at a stated precision of 4 px or
+    better, at most 0.1 % of all pixels miss the truth by more than they state, nothing off-screen is decoded, and
+    valid pixels keep their full decode."""
+    man, frames, flow, lit, far = noisy_capture(texel, 1.5, noise)
+    m = decode(man, frames, mask=np.ones((NH, NW), bool))
+    at4 = m.decoded & lit & (m.precision.max(-1) <= 4.0)
+    assert at4.sum() / lit.sum() >= floor, f"{100 * at4.sum() / lit.sum():.1f} % at <= 4 px"
+    assert beyond_precision(m, flow).mean() <= 0.001, f"{100 * beyond_precision(m, flow).mean():.3f} %"
+    assert not m.decoded[far].any()
+    assert (m.decoded >= m.valid).all() and np.array_equal(m.coarse_flow[m.valid], m.flow[m.valid])
+    assert (m.precision[m.decoded] >= 0.5).all() and not m.precision[~m.decoded].any()
+
+
+def test_coarse_hull_of_a_free_bit_on_its_edge_is_two_cells():
+    """Gray property: a bit read under the noise at its own edge, the bits below it sure, leaves the two
+    neighbouring texels, not its whole block; a dead bit leaves its whole cell; a bit left free far from its edge
+    (noise on a dim pixel), the span to its mirror image: wide, and said so."""
+    from matting_render.matte.coarse import coarse_codes
+    order = [("x", b) for b in (2, 1, 0)] + [("y", 0)]
+    g = gray_encode(np.array([3, 4, 5, 1]))   # 3 | 4: bit 2's edge; the 5: bit 0 dead; 1: bit 2 free far off
+    diff = np.stack([np.where((g >> b) & 1, 1.0, -1.0) for b in (2, 1, 0)] + [np.ones(4)])[:, None, :]
+    sure = np.ones(diff.shape, bool)
+    sure[0, 0, :2] = False            # texels 3 and 4 read with bit 2 under the noise
+    sure[0, 0, 3] = False
+    alive = np.ones(diff.shape, bool)
+    alive[2, 0, 2] = False           # texel 5: bit 0 blurred out
+    c = coarse_codes(order, diff, sure, alive, np.ones((1, 4), bool), {"x": 3, "y": 1}, {"x": 8, "y": 2})
+    assert c.lo["x"][0].tolist() == [3, 3, 4, 1] and c.hi["x"][0].tolist() == [4, 4, 5, 6]
+    assert c.half_width("x", 1.0)[0].tolist() == [2.0, 2.0, 2.0, 4.0] and c.decoded.all()
+
+
+def test_exact_frames_state_half_a_texel_and_decode_as_before():
+    """Renders: the coarse map is the valid one, bit for bit, at half a texel (1 / (2 subpixel) px); nothing is
+    decoded where nothing is valid."""
+    cs = CodeSpace(48, 36, subpixel=4, margin=8)
+    v, u = np.mgrid[0:36, 0:48].astype(np.float64)
+    flow = np.stack([3 * np.sin(v / 7.0), 2 * np.cos(u / 5.0)], -1)
+    flow[:4] = 200.0   # rays that miss the screen: invalid
+    man, frames = synth_frames(cs, True, flow)
+    m = decode(man, frames, mask=np.ones((36, 48), bool))
+    assert m.valid[4:].all() and not m.valid[:4].any()
+    assert np.array_equal(m.decoded, m.valid) and np.array_equal(m.coarse_flow, m.flow)
+    assert (m.precision[m.valid] == 0.125).all() and not m.precision[~m.valid].any()
+
+
+def test_decode_command_writes_the_coarse_flow_and_its_uncertainty(tmp_path):
+    """Through the command line: flow_coarse.exr and uncertainty.exr beside flow.exr, as decode gives them (EXRs
+    that OpenCV reads); a corrupt frame is one line naming it, exit 2, no traceback, nothing written."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from matting_render.io import read_flow_exr, write_png
+    man, frames, *_ = noisy_capture(1, 1.5, 0.05)
+    for name, img in frames.items():
+        write_png(tmp_path / name.replace(".exr", ".png"), np.rint(img * 255).astype(np.uint8))
+    (tmp_path / "manifest.json").write_text(json.dumps(man).replace(".exr", ".png"))
+    repo = Path(__file__).resolve().parent.parent
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "matting_render.cli", "decode-graycode", *map(str, args)],
+                              capture_output=True, text=True, cwd=repo)
+
+    r = run(tmp_path, "--out", tmp_path / "dec")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "flow_coarse.exr" in r.stdout and "uncertainty.exr" in r.stdout
+    m = decode_folder(tmp_path)
+    flow, decoded = read_flow_exr(tmp_path / "dec" / "flow_coarse.exr")
+    prec, decoded2 = read_flow_exr(tmp_path / "dec" / "uncertainty.exr")
+    assert np.array_equal(decoded, m.decoded) and np.array_equal(decoded2, m.decoded) and m.decoded.mean() > 0.9
+    assert np.array_equal(flow, m.coarse_flow) and np.array_equal(prec, m.precision)
+    (tmp_path / "code_004.png").write_bytes(b"not a png at all")
+    r = run(tmp_path, "--out", tmp_path / "dec2")
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "code_004.png" in lines[0] and "Traceback" not in r.stderr
+    assert not (tmp_path / "dec2").exists()

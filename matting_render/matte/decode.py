@@ -269,25 +269,33 @@ def decode_rows(pf: PatternFrames, rows: slice, opts: DecodeOptions, out: dict, 
     return True
 
 
-def noise_tests(noise: Noise, lum: np.ndarray, floors: list, opts: DecodeOptions):
+def noise_tests(noise: Noise, lum: np.ndarray, spans: list, order: list, opts: DecodeOptions):
     """Noisy frames: (trusted: white - black well above the noise, every bit several sigma out of it and its
     pattern alive around the pixel; shaky: some bit under sure_k sigma; sees: white - black well above the noise;
-    per pair sure: the bit over its contrast floor (`floors`) and coarse_k sigma, alive: not blurred out), or None
-    when the estimate is 0 anyway."""
+    per pair sure: the bit over min_contrast of its white - black (`spans`) and coarse_k sigma, alive: not blurred
+    out), or None when the estimate is 0 anyway."""
     sigma = residual_noise(None, noise.resid) if noise.is_spread else residual_noise(noise.resid)
     if not sigma.any():
         return None
     sees = lum >= np.maximum(opts.min_signal, opts.signal_k * median0(sigma))
     ok, shaky = sees.copy(), np.zeros_like(sees)
     sure, alive = np.empty(noise.diff.shape, bool), np.empty(noise.diff.shape, bool)
+    amp = None
     for k, (d, s) in enumerate(zip(noise.diff, sigma)):
         mag = np.abs(d)
         ok &= mag >= opts.noise_k * s
-        rms = np.sqrt(box_mean(np.square(d)[None], 7)[0])
+        ms = box_mean(np.square(d)[None], 7)[0]
+        rms = np.sqrt(ms)
         ok &= rms >= opts.live_k * s   # not blurred out
         np.greater_equal(rms, opts.coarse_live_k * s, out=alive[k])
+        if k and order[k - 1][0] == order[k][0]:
+            # blur takes a bit's contrast to about the square of the next coarser one's (a Gaussian: the 4th
+            # power): a finer bit much stronger than that is a bias (aliasing, moire), not its pattern
+            alive[k] &= np.square(amp) * spans[k] >= opts.coarse_live_k * np.sqrt(2) * s
+        # the bit's contrast (first harmonic, noise taken out) as a fraction of white - black, for the next
+        amp = np.minimum(np.sqrt(2 * np.maximum(ms - np.square(s), 0)) / np.maximum(spans[k], 1e-12), 1.0)
         shaky |= mag < opts.sure_k * s   # noise could have flipped it
-        np.greater_equal(mag, np.maximum(floors[k], opts.coarse_k * s), out=sure[k])
+        np.greater_equal(mag, np.maximum(opts.min_contrast * spans[k], opts.coarse_k * s), out=sure[k])
     return ok, shaky, sees, sure, alive
 
 
@@ -312,8 +320,8 @@ def read_all(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions = Dec
     tests, coarse = None, None
     if noise is not None:
         wb = pf.white_black(slice(None))[2]
-        floors = [opts.min_contrast * np.maximum(np.subtract(*wb[c]), 0.0) for c in pf.sig]
-        tests = noise_tests(noise, lum, floors, opts)
+        spans = [np.maximum(np.subtract(*wb[c]), 0.0) for c in pf.sig]
+        tests = noise_tests(noise, lum, spans, pf.order, opts)
     if tests is not None:
         ok, shaky, sees, sure, alive = tests
         trusted &= ok
