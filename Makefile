@@ -62,7 +62,7 @@ crosscheck: setup
 	$(PY) -m matting_render.cli crosscheck $(OUT) --report $(OUT)/crosscheck.json
 
 train: setup
-	$(PY) -m reflow6d.cli train --data $(OUT) $(if $(OBJ),--obj $(OBJ)) --config configs/reflow6d.yaml --out $(RUN)
+	$(PY) -m reflow6d.cli train --data $(OUT) $(if $(OBJ),--obj $(OBJ)) --config configs/train/reflow6d.yaml --out $(RUN)
 
 eval: setup
 	$(PY) -m reflow6d.cli evaluate --data $(OUT) --split test --checkpoint $(RUN)/last.pt --out $(RUN)/eval

@@ -1,8 +1,8 @@
 """The paper's ablation, powered (issue 15): full, no_composite, no_flow, no_rho and geometric, several seeds each,
-on configs/ablation.yaml's data, scored on `test` (the training distribution) and `test_shift` (the same objects in
-front of held-out photos, configs/ablation_shift.yaml). Resumable across sittings: a ledger of finished runs
-(bench/results/ablation.json: metrics, per-target scores, config hash, seed) is read first, finished runs are
-skipped, an unfinished one continues from its last checkpoint (train.ckpt_every iterations apart).
+on configs/datasets/ablation.yaml's data, scored on `test` (the training distribution) and `test_shift` (the same
+objects in front of held-out photos, configs/datasets/ablation_shift.yaml). Resumable across sittings: a ledger of
+finished runs (bench/results/ablation.json: metrics, per-target scores, config hash, seed) is read first, finished
+runs are skipped, an unfinished one continues from its last checkpoint (train.ckpt_every iterations apart).
 
     .venv/bin/python bench/ablation.py            # render what is missing, pack, train and score what is missing
     .venv/bin/python bench/ablation.py --report   # tables, plot and verdicts from the ledger alone (docs/ACCURACY.md)
@@ -33,7 +33,8 @@ from bench.accuracy import VARIANTS  # noqa: E402
 LEDGER = REPO / "bench" / "results" / "ablation.json"
 DATA, SHIFT, PHOTOS = REPO / "data" / "ablation", REPO / "data" / "ablation_shift", REPO / "data" / "heldout_photos"
 RUNS = REPO / "runs" / "ablation"
-MODEL_CONFIG = REPO / "configs" / "ablation_model.yaml"
+MODEL_CONFIG = REPO / "configs" / "train" / "ablation_model.yaml"
+DATASETS = REPO / "configs" / "datasets"
 DATA_CONFIGS = ("ablation.yaml", "ablation_shift.yaml")
 SEEDS = (0, 1)
 SPLITS = {"test": (DATA, "test"), "test_shift": (SHIFT, "test")}
@@ -92,7 +93,7 @@ def write_photos() -> None:
 def prepare_data() -> Path:
     """Render both datasets (what is missing), then pack the training split; returns the pack."""
     write_photos()
-    for cfg, out in ((REPO / "configs" / "ablation.yaml", DATA), (REPO / "configs" / "ablation_shift.yaml", SHIFT)):
+    for cfg, out in ((DATASETS / "ablation.yaml", DATA), (DATASETS / "ablation_shift.yaml", SHIFT)):
         py("-m", "matting_render.cli", "render", "--config", cfg, "--out", out, "--resume")
     pack = RUNS / "train.npz"
     if not pack.is_file():
@@ -124,7 +125,7 @@ def run_hash(variant: str, seed: int, pack_hash: str, iterations: int | None) ->
     """What makes a run: its resolved training config (every key of the base chain, the variant, seed and
     iterations), the training pack and the two rendered datasets' configs."""
     text = json.dumps({"config": run_config(variant, seed, iterations), "pack": pack_hash,
-                       "data": [(REPO / "configs" / f).read_text() for f in DATA_CONFIGS]}, sort_keys=True)
+                       "data": [(DATASETS / f).read_text() for f in DATA_CONFIGS]}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -413,7 +414,7 @@ def main():
     if trained_on not in (None, pack_hash) and ledger["runs"] and not (args.only or args.new_pack):
         fail(f"error: {pack}: its hash {pack_hash} is not the ledger's {trained_on}: other data (or encoders) than "
              "its runs were trained on; `--new-pack` trains every run anew on them, `--only RUN` one run")
-    ledger["protocol"] = {"data": "configs/ablation.yaml", "shift": "configs/ablation_shift.yaml",
+    ledger["protocol"] = {"data": "configs/datasets/ablation.yaml", "shift": "configs/datasets/ablation_shift.yaml",
                           "model": str(MODEL_CONFIG.relative_to(REPO)),
                           "pack": trained_on if trained_on and args.only and not args.new_pack else pack_hash}
     for seed in map(int, args.seeds.split(",")):

@@ -104,7 +104,7 @@ def plot_curve(points: dict[str, list[tuple[int, float, float]]], png: Path) -> 
 @click.option("--ablations", is_flag=True, help="Train and evaluate every variant (full, no_composite, no_flow, "
                                                 "no_rho, geometric).")
 @click.option("--variants", default=",".join(VARIANTS), show_default=True, help="Subset for --ablations.")
-@click.option("--config", default="configs/reflow6d.yaml", show_default=True, help="Training config.")
+@click.option("--config", default="configs/train/reflow6d.yaml", show_default=True, help="Training config.")
 @click.option("--iterations", type=int, default=None, help="Training iterations per variant (config default).")
 @click.option("--obj", "objs", multiple=True, help="Object(s) to train on (default: every model).")
 @click.option("--device", default=None, help="Training device (auto: CUDA when present); --snapshots "

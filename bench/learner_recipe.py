@@ -4,9 +4,9 @@
   .venv/bin/python bench/learner_recipe.py --arms pm3,noaug --until 1500 --threads 1   # screening, one core
   .venv/bin/python bench/learner_recipe.py --report              # tables and plot from the ledger alone
 
-Protocol (docs/ACCURACY.md, "The learner-recipe study"): `configs/learner_recipe.yaml` (one glass mug, 1000
+Protocol (docs/ACCURACY.md, "The learner-recipe study"): `configs/datasets/learner_recipe.yaml` (one glass mug, 1000
 training views, 200 held-out test views), every arm on the same pack of the training split, the same 9000-iteration
-schedule (`configs/reflow6d_cpu.yaml`, batch 8, cosine from 72 %), seed 0. An arm is the CPU config with every
+schedule (`configs/train/reflow6d_cpu.yaml`, batch 8, cosine from 72 %), seed 0. An arm is the CPU config with every
 studied key set explicitly (ARMS), so that a later change of the stock defaults does not change what an arm means.
 Each arm stops at every STAGES iteration (`reflow6d train --stop-at`, the schedule unchanged) and its checkpoint is
 scored on all 200 test targets; the ledger `bench/results/learner_recipe.json` keeps one record per arm and stage
@@ -37,10 +37,10 @@ from ablation import fail, file_hash, summary, target_scores  # noqa: E402 -- be
 
 REPO = Path(__file__).resolve().parent.parent
 LEDGER = REPO / "bench" / "results" / "learner_recipe.json"
-DATA_CONFIG = REPO / "configs" / "learner_recipe.yaml"
+DATA_CONFIG = REPO / "configs" / "datasets" / "learner_recipe.yaml"
 DATA = REPO / "data" / "learner_recipe"
 RUNS = REPO / "runs" / "learner_recipe"
-MODEL_CONFIG = REPO / "configs" / "reflow6d_cpu.yaml"
+MODEL_CONFIG = REPO / "configs" / "train" / "reflow6d_cpu.yaml"
 STAGES = (1500, 3000, 4500, 6000, 7500, 9000)
 ROT_WINDOW = 300                  # training rotation error: mean over the last 300 iterations of a stage
 SCHEDULE = {"train.iterations": 9000, "train.batch_size": 8, "train.ckpt_every": 500, "train.log_every": 10,
@@ -216,7 +216,7 @@ def run_control(out: Path, h: str, pack_hash: str, stages: list[int], env: dict,
     env = dict(env, PYTHONPATH=str(tree))
     snaps = out / "snaps"
     snaps.mkdir(exist_ok=True)
-    args = ["-m", "reflow6d.cli", "train", "--data", DATA, "--config", tree / "configs" / "reflow6d_cpu.yaml",
+    args = ["-m", "reflow6d.cli", "train", "--data", DATA, "--config", tree / "configs" / "train" / "reflow6d_cpu.yaml",
             "--out", out] + [a for s in sets_of("control") for a in ("--set", s)]
     if (out / "last.pt").is_file():
         args.append("--resume")

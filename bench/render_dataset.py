@@ -37,7 +37,7 @@ TARGETS = {"tod": 1200, "tod_tabletop": 400}
 
 
 def bench_config(name: str, views: int, recipe: dict):
-    cfg = load_config(REPO / "configs" / f"{name}.yaml").with_views(0)
+    cfg = load_config(REPO / "configs" / "datasets" / f"{name}.yaml").with_views(0)
     splits = dict(cfg.splits, train_pbr=dataclasses.replace(cfg.splits["train_pbr"], views=views))
     return dataclasses.replace(cfg, splits=splits, render=dataclasses.replace(cfg.render, **recipe))
 
@@ -54,7 +54,7 @@ def main():
     device = choose_device_or_exit(args.device)
     rows = []
     for name in args.configs.split(","):
-        kind = load_config(REPO / "configs" / f"{name}.yaml").scene.kind
+        kind = load_config(REPO / "configs" / "datasets" / f"{name}.yaml").scene.kind
         views = max(2, args.views // 2) if kind == "tabletop" else args.views
         for recipe, overrides in RECIPES[kind].items():
             if args.no_before and overrides:

@@ -2,7 +2,7 @@
 denoiser qualities, against a 256-sample render of the same scene. PSNR on sRGB over the whole image and over the
 glass pixels (where the noise is). Writes a table and bench/results/tabletop_rgb.json.
 
-    .venv/bin/python bench/tabletop_rgb.py [--config configs/tod_tabletop.yaml] [--image 0] [--reference 256]
+    .venv/bin/python bench/tabletop_rgb.py [--config configs/datasets/tod_tabletop.yaml] [--image 0] [--reference 256]
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def psnr(a, b, where=None) -> float:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(REPO / "configs" / "tod_tabletop.yaml"))
+    ap.add_argument("--config", default=str(REPO / "configs" / "datasets" / "tod_tabletop.yaml"))
     ap.add_argument("--image", type=int, default=0, help="train_pbr image id of the scene")
     ap.add_argument("--reference", type=int, default=256, help="samples of the reference render")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "tabletop_rgb.json"))

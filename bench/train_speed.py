@@ -115,7 +115,7 @@ def bench_loader_share(pack_path, sets, iters: int, warmup: int = 40) -> dict:
     from reflow6d.config import load_config
     from reflow6d.pack import read_pack
 
-    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "reflow6d_cpu.yaml",
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "train" / "reflow6d_cpu.yaml",
                       sets + ["train.device=cpu", "train.grad_share_every=0", "train.tensorboard=false"])
     with tempfile.TemporaryDirectory() as tmp:
         run = T._build(pack_path, [], cfg, torch.device("cpu"), 0, 1, Path(tmp) / "last.pt", read_pack(pack_path))
@@ -144,7 +144,7 @@ def loader_table(pack_path, iters: int, out) -> None:
     io.write_json(out, {"pack": str(pack_path), "iterations": iters, "threads": torch.get_num_threads(),
                         "cpu_count": os.cpu_count(), "platform": platform.platform(),
                         "load_average_at_end": os.getloadavg(), "rows": rows,
-                        "note": "input 128, head 128, batch 8 (configs/reflow6d_cpu.yaml); medians after warm-up",
+                        "note": "input 128, head 128, batch 8 (configs/train/reflow6d_cpu.yaml); medians after warm-up",
                         "target": "loader share < 10 % of the step"})
     print(f"wrote {out}")
 

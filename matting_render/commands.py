@@ -53,7 +53,8 @@ def parse_shard(value: str) -> tuple[int, int]:
 
 @click.command("render")
 @click.option("--config", "config", required=True, type=click.Path(dir_okay=False),
-              help="Dataset config (configs/tod.yaml, configs/trans32k6d.yaml, configs/demo.yaml).")
+              help="Dataset config: a file, or a stock config's name (tod, trans32k6d, demo, ...: `matting-render "
+                   "configs` lists them).")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Dataset folder (BOP layout).")
 @click.option("--views", type=click.IntRange(min=0), default=None, help="Images per split (overrides the config).")
 @click.option("--workers", type=click.IntRange(min=1), default=DEFAULT_WORKERS, show_default=True,

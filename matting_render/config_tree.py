@@ -47,8 +47,8 @@ def stock_configs(kind: str) -> list[tuple[str, str]]:
             if not line.startswith("#"):
                 break
             lines.append(line.lstrip("# ").strip())
-        text = " ".join(lines)
-        out.append((f.stem, text.split(". ")[0].rstrip(".") if text else ""))
+        first = " ".join(lines).split(". ")[0].rstrip(".")
+        out.append((f.stem, first if len(first) <= 90 else first[:first.rfind(" ", 0, 87)] + " ..."))
     return out
 
 

@@ -20,7 +20,7 @@ from .train import plan_runs, run_summary, train
 @click.option("--data", "data_root", required=True, type=click.Path(),
               help="BOP dataset folder with mattes, or a pack file (`reflow6d pack`).")
 @click.option("--obj", "objs", multiple=True, help="Object name or id (repeatable); default: every model.")
-@click.option("--config", "config_path", default="configs/reflow6d.yaml", show_default=True, type=click.Path(),
+@click.option("--config", "config_path", default="configs/train/reflow6d.yaml", show_default=True, type=click.Path(),
               help="YAML config (model, data, loss, train sections, optional base: FILE; docs/CONFIG.md).")
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Run folder (last.pt, log.csv, curves.png).")
 @click.option("--iterations", type=int, default=None, help="Override train.iterations.")
@@ -127,7 +127,7 @@ def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, 
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="The pack file to write (.npz).")
 @click.option("--obj", "objs", multiple=True, help="Object name or id (repeatable); default: every model.")
-@click.option("--config", "config_path", default="configs/reflow6d.yaml", show_default=True, type=click.Path(),
+@click.option("--config", "config_path", default="configs/train/reflow6d.yaml", show_default=True, type=click.Path(),
               help="Training config whose data section shapes the crops (input_res, pad_scale, dzi_*, bbox_type, "
                    "min_visib, split); training from the pack must agree with it.")
 @click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE", help="Override a config value.")
@@ -186,7 +186,7 @@ def predict_cmd(checkpoint, image, camera, bbox, detections, obj, models_info, o
 @click.option("--report", "report", default="demo_report", show_default=True, type=click.Path(file_okay=False),
               help="Report folder (index.md and pictures).")
 @click.option("--iterations", type=int, default=1500, show_default=True, help="Training iterations.")
-@click.option("--views", type=int, default=None, help="Images per split (default: configs/demo.yaml).")
+@click.option("--views", type=int, default=None, help="Images per split (default: configs/datasets/demo.yaml).")
 def demo_cmd(out, report, iterations, views):
     """Run the whole pipeline on the demo dataset and write a report with pictures (make demo)."""
     from .demo import run_demo

@@ -21,6 +21,7 @@ from matting_render.validation import boolean, check_keys, choice, err, number, 
 MODES = ("refractive", "geometric")
 AMP_MODES = ("none", "bf16")
 PNP_FLOW = ("raw", "tanh")
+FLOW_UNITS = ("px", "map")
 PNP_INIT = ("torch", "gdrn")
 RESNETS = ("resnet18", "resnet34")
 ABLATIONS = ("no_flow", "no_rho", "no_composite", "geometric")
@@ -81,6 +82,7 @@ class LossConfig:
     z: float = 1.0            # L1 on SITE dz
     composite: float = 1.0
     no_composite: bool = False  # ablation switch: drop the compositing loss
+    flow_unit: str = "px"     # the flow term's unit: px (output-map pixels) | map (fractions of the map side)
     max_sym_disc_step: float = 0.01  # bop_toolkit's: the farthest vertex moves <= 0.01 d per step (1.14 deg)
 
 
@@ -202,7 +204,8 @@ FIELDS = {
              "color_jitter": _PROBABILITY, "bg_replace": _PROBABILITY, "bg_folder": _str(), "bg_bank": _int(0),
              "n_model_points": _int(1), "cache": _bool, "num_workers": _int(0), "augment": _bool},
     "loss": {**{k: _WEIGHT for k in ("mask", "flow", "rho", "region", "xyz", "rot", "centroid", "z", "composite")},
-             "no_composite": _bool, "max_sym_disc_step": _float(0.0, 1.0, lo_open=True)},
+             "no_composite": _bool, "max_sym_disc_step": _float(0.0, 1.0, lo_open=True),
+             "flow_unit": _choice(FLOW_UNITS)},
     "train": {"iterations": _int(0), "batch_size": _int(1), "lr": _float(0.0, lo_open=True),
               "weight_decay": _float(0.0), "warmup_iters": _int(0), "warmup_factor": _float(0.0, 1.0),
               "anneal_point": _float(0.0, 1.0), "log_every": _int(1), "ckpt_every": _int(1),

@@ -171,7 +171,7 @@ class Demo:
     def render_dataset(self, views) -> None:
         from matting_render import bop
 
-        self.step("render", self.mr + ["render", "--config", "configs/demo.yaml", "--out", str(self.data),
+        self.step("render", self.mr + ["render", "--config", "configs/datasets/demo.yaml", "--out", str(self.data),
                                        "--resume"] + (["--views", str(views)] if views else []), timing="render")
         self.ctx["n_images"] = len({(i.split, i.im_id) for i in bop.instances(self.data)})
         self.ctx["sheet"] = self.report / "contact_sheet.png"
@@ -200,7 +200,7 @@ class Demo:
 
     def learn(self, iterations: int) -> None:
         ctx, run_dir = self.ctx, self.run_dir
-        self.step("train", self.r6 + ["train", "--data", str(self.data), "--config", "configs/reflow6d_cpu.yaml",
+        self.step("train", self.r6 + ["train", "--data", str(self.data), "--config", "configs/train/reflow6d_cpu.yaml",
                                       "--out", str(run_dir), "--iterations", str(iterations)], timing="train")
         shutil.copy(run_dir / "curves.png", self.report / "curves.png")
         ctx["curves"] = self.report / "curves.png"

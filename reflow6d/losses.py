@@ -1,5 +1,5 @@
 """ReFlow6D losses: maps (mask, flow, rho, regions or xyz), pose (point matching, centroid, z) and the
-differentiable compositing loss. All weights come from LossConfig (configs/reflow6d.yaml `loss:`)."""
+differentiable compositing loss. All weights come from LossConfig (configs/train/reflow6d.yaml `loss:`)."""
 from __future__ import annotations
 
 import numpy as np
@@ -74,7 +74,10 @@ def compute_losses(out: dict, batch: dict, cfg: LossConfig, ctx: PoseLossContext
             terms[name] = weight * fn()
 
     add("mask", cfg.mask, lambda: torch.abs(out["mask"] - m).mean())
-    add("flow", cfg.flow, lambda: _masked_l1(out["flow"], batch["flow"], valid))
+    # flow_unit map: the L1 in fractions of the map side, as the code before issue 11 (scale-free: the same
+    # term at every input size; in pixels the term is map_res times larger and takes most of the gradient)
+    per = float(m.shape[-1]) if cfg.flow_unit == "map" else 1.0
+    add("flow", cfg.flow, lambda: _masked_l1(out["flow"], batch["flow"], valid) / per)
     add("rho", cfg.rho, lambda: _masked_l1(out["rho"], batch["rho"], m))
     add("xyz", cfg.xyz, lambda: _masked_l1(out["xyz"], batch["xyz"], batch["xyz_valid"]))
     has_lab = batch["xyz_valid"][:, 0] > 0

@@ -54,7 +54,7 @@ def tree(root: Path) -> set[str]:
 def rendered(tmp_path_factory):
     """The demo config at 128x96: one object per image, no distractors; 2 + 1 views, 16 rho samples."""
     tmp = tmp_path_factory.mktemp("rendered")
-    data = yaml.safe_load((REPO / "configs" / "demo.yaml").read_text())
+    data = yaml.safe_load((REPO / "configs" / "datasets" / "demo.yaml").read_text())
     data["camera"] = {"width": 128, "height": 96, "fx": 120.0, "fy": 120.0, "cx": 63.5, "cy": 47.5}
     data["splits"] = {"train_pbr": {"views": 2, "seed": 1}, "test": {"views": 1, "seed": 2}}
     data["render"].update(rgb_samples=4, rho_samples=16)

@@ -100,9 +100,9 @@ def _logs(folder: Path) -> str:
 
 @pytest.fixture(scope="module")
 def tiny_config(tmp_path_factory) -> Path:
-    """configs/demo.yaml at 80x60 with 6 images (4 train_pbr, 2 test) and few samples: seconds per image. Only
+    """configs/datasets/demo.yaml at 80x60 with 6 images (4 train_pbr, 2 test) and few samples: seconds per image. Only
     keys demo.yaml has are changed, so it follows the stock config."""
-    cfg = yaml.safe_load((REPO / "configs" / "demo.yaml").read_text())
+    cfg = yaml.safe_load((REPO / "configs" / "datasets" / "demo.yaml").read_text())
     cfg["name"] = "cluster_tiny"
     cam = cfg["camera"]
     f = 80 / cam["width"]
@@ -161,7 +161,8 @@ def test_train_sbatch_runs_two_cpu_ranks_under_torchrun(cluster, unsharded, tmp_
     env = dict(cluster, NPROC="2", TORCHRUN_OPTS=f"--log-dir {ranks} --tee 3")   # sbatch exports it all
     job = sbatch(env, "--chdir", str(tmp_path), "--cpus-per-task", "2", "-o", str(tmp_path / "train.log"),
                  str(SLURM / "train.sbatch"),
-                 "--data", str(unsharded), "--config", str(REPO / "configs" / "reflow6d.yaml"), "--out", str(run),
+                 "--data", str(unsharded), "--config", str(REPO / "configs" / "train" / "reflow6d.yaml"),
+                 "--out", str(run),
                  "--iterations", "2", "--device", "cpu", "--batch-size", "2", "--set", "data.input_res=64",
                  "--set", "model.head_channels=32", "--set", "data.n_model_points=100")
     states = wait(cluster, [job], timeout=300)

@@ -7,7 +7,7 @@ import yaml
 from matting_render.config import load_config, parse_config
 from matting_render.errors import InputError
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = Path(__file__).resolve().parent.parent / "configs" / "datasets"
 
 
 def test_tod_camera_and_objects():

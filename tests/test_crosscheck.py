@@ -296,8 +296,8 @@ TINY_RHO_SAMPLES = 128
 
 
 def _render_tiny(tmp: Path, name: str, ior: float) -> Path:
-    """configs/demo.yaml (160x120) with one test image and few samples, rendered by Blender at `ior`."""
-    data = yaml.safe_load((REPO / "configs" / "demo.yaml").read_text())
+    """configs/datasets/demo.yaml (160x120) with one test image and few samples, rendered by Blender at `ior`."""
+    data = yaml.safe_load((REPO / "configs" / "datasets" / "demo.yaml").read_text())
     data["splits"] = {"test": {"views": 1, "seed": 2}}
     data["render"].update(ior=ior, rgb_samples=4, denoise=False, rho_samples=TINY_RHO_SAMPLES)
     cfg = tmp / f"{name}.yaml"

@@ -25,7 +25,7 @@ SPLITS = ("train_pbr", "test")
 
 
 def tiny_config(tmp: Path) -> Path:
-    data = yaml.safe_load((REPO / "configs" / "demo.yaml").read_text())
+    data = yaml.safe_load((REPO / "configs" / "datasets" / "demo.yaml").read_text())
     data["camera"] = {"width": 128, "height": 96, "fx": 120.0, "fy": 120.0, "cx": 63.5, "cy": 47.5}
     data["splits"] = {"train_pbr": {"views": 2, "seed": 1}, "test": {"views": 2, "seed": 2}}
     # rho noise would dominate the validate PSNR and the Mitsuba rho comparison
@@ -225,7 +225,7 @@ def test_scene_json_rebuild_waits_for_a_shard_holding_the_lock(tmp_path):
     from matting_render.dataset.writer import write_scene_jsons
     from matting_render.io import write_json
 
-    cfg = load_config(REPO / "configs" / "demo.yaml")
+    cfg = load_config(REPO / "configs" / "datasets" / "demo.yaml")
 
     def record(im_id):
         write_json(part_path(tmp_path, Task("test", im_id)), {
@@ -255,7 +255,7 @@ def test_bad_config_one_line_exit_2(tmp_path, edit, needle):
     import trimesh
     box = trimesh.creation.box(extents=[10, 10, 10])
     trimesh.Trimesh(box.vertices, box.faces[:-1]).export(tmp_path / "open.ply")
-    data = yaml.safe_load((REPO / "configs" / "demo.yaml").read_text())
+    data = yaml.safe_load((REPO / "configs" / "datasets" / "demo.yaml").read_text())
     edit(data, tmp_path)
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(yaml.safe_dump(data))

@@ -88,7 +88,7 @@ def test_a_failing_probe_means_the_cpu(monkeypatch, no_cache):
 
 @NO_GPU_HERE
 @pytest.mark.parametrize("args", [
-    ["render", "--config", "configs/demo.yaml", "--out", "{out}", "--views", "1", "--device", "cuda"],
+    ["render", "--config", "configs/datasets/demo.yaml", "--out", "{out}", "--views", "1", "--device", "cuda"],
     ["annotate", "{out}", "--split", "test", "--device", "optix"],
 ])
 def test_cli_refuses_a_missing_gpu_in_one_line(tmp_path, args):

@@ -332,7 +332,7 @@ def test_evaluate_checkpoint_with_the_real_predictor(bop, tmp_path):
     from reflow6d.train import load_config
 
     root, _ = bop
-    cfg = load_config("configs/reflow6d.yaml", ["data.input_res=64", "model.head_channels=32"])
+    cfg = load_config("configs/train/reflow6d.yaml", ["data.input_res=64", "model.head_channels=32"])
     ckpt = tmp_path / "untrained.pt"
     save_checkpoint(ckpt, ReFlow6D(cfg.model, cfg.data.input_res, n_objects=2), cfg, [1, 2], 0)
     m, paths = evaluate_checkpoint(root, "test", ckpt, tmp_path / "eval", vsd=True, progress=False)
@@ -470,7 +470,7 @@ def _save(path, obj_ids=(1, 2), root=None):
     from reflow6d.model import ReFlow6D
     from reflow6d.train import load_config
 
-    cfg = load_config("configs/reflow6d.yaml", SMALL)
+    cfg = load_config("configs/train/reflow6d.yaml", SMALL)
     objects = checkpoint_objects(root, obj_ids) if root is not None else None
     save_checkpoint(path, ReFlow6D(cfg.model, cfg.data.input_res, n_objects=len(obj_ids)), cfg, list(obj_ids), 0,
                     objects=objects)
@@ -579,7 +579,7 @@ def test_predictor_returns_flow_in_output_map_pixels(bop):
             out["flow"] = torch.full_like(out["flow"], 0.25)
             return out
 
-    cfg = load_config("configs/reflow6d.yaml", SMALL)
+    cfg = load_config("configs/train/reflow6d.yaml", SMALL)
     pred = Predictor(FixedFlow(ReFlow6D(cfg.model, cfg.data.input_res)), cfg, [1])
     rgb = np.full((H, W, 3), 100, np.uint8)
     (r,) = pred.predict(rgb, K, [(40.0, 30.0, 50.0, 40.0)], [1])

@@ -464,6 +464,38 @@ def test_exact_frames_state_half_a_texel_and_decode_as_before():
     assert (m.precision[m.valid] == 0.125).all() and not m.precision[~m.valid].any()
 
 
+def test_photos_through_a_reference_decode_coarse_with_honest_precision():
+    """--reference: the object-free capture sharp enough to fit the screen map (blur 0.5 px), the capture with the
+    object blurred 1.6 px (1.3-px texels: its finest bits unreadable) behind a disc that shifts the view by
+    (4, -3) px. The disc still comes out, coarse, its precision through the homography honest except within 3 px
+    of its rim, where the blur mixes two landing points."""
+    import cv2
+
+    from matting_render.matte.decode import fit_screen_map
+    cs, size, a = CodeSpace(64, 48), (96, 72), np.deg2rad(6)
+    H_true = np.array([[1.3 * np.cos(a), -1.3 * np.sin(a), 9.0], [1.3 * np.sin(a), 1.3 * np.cos(a), 2.0],
+                       [2e-4, 1e-4, 1.0]])
+    v, u = np.mgrid[0:72, 0:96]
+    disc = (u - 48.0) ** 2 + (v - 36.0) ** 2 < 14.0 ** 2
+    rng = np.random.default_rng(0)
+
+    def shoot(frames, blur, noise):
+        return {k: np.rint(np.clip(cv2.GaussianBlur(f, (0, 0), blur) + rng.normal(0, noise, f.shape), 0, 1)
+                           * 255).astype(np.float32) / 255 for k, f in frames.items()}
+
+    ref_man, ref_frames = photo_frames(cs, H_true, size)
+    screen = fit_screen_map(ref_man, shoot(ref_frames, 0.5, 0.01))
+    man, frames = photo_frames(cs, H_true, size, shift=(4.0, -3.0), region=disc, gain=0.8)
+    m = decode(man, shoot(frames, 1.6, 0.05), reference=screen)
+    truth = np.where(disc[..., None], [4.0, -3.0], 0.0)
+    rim = (cv2.distanceTransform(disc.astype(np.uint8), cv2.DIST_L2, 5)
+           + cv2.distanceTransform((~disc).astype(np.uint8), cv2.DIST_L2, 5)) < 3
+    beyond = beyond_precision(m, truth)
+    assert m.valid[disc].mean() < 0.3 and (m.decoded & disc & (m.precision.max(-1) <= 4)).sum() > 0.75 * disc.sum()
+    assert not (beyond & ~rim).any() and beyond.mean() <= 0.002
+    assert not m.decoded[~screen.trusted].any()
+
+
 def test_decode_command_writes_the_coarse_flow_and_its_uncertainty(tmp_path):
     """Through the command line: flow_coarse.exr and uncertainty.exr beside flow.exr, as decode gives them (EXRs
     that OpenCV reads); a corrupt frame is one line naming it, exit 2, no traceback, nothing written."""

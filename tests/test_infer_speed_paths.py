@@ -97,7 +97,7 @@ def _save(path, seed=0):
     from reflow6d.checkpoint import save_checkpoint
     from reflow6d.train import load_config
 
-    cfg = load_config(REPO / "configs" / "reflow6d.yaml", SMALL)
+    cfg = load_config(REPO / "configs" / "train" / "reflow6d.yaml", SMALL)
     torch.manual_seed(seed)
     save_checkpoint(path, ReFlow6D(cfg.model, cfg.data.input_res, n_objects=1), cfg, [1], 0)
     return path

@@ -11,7 +11,7 @@ from matting_render.config import load_config, parse_config
 from matting_render.dataset import models
 from matting_render.errors import InputError
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = Path(__file__).resolve().parent.parent / "configs" / "datasets"
 
 
 @pytest.mark.parametrize("name,lo,hi", [("ball_0", 40, 90), ("bottle_1", 150, 260), ("cup_0", 80, 160),

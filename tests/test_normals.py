@@ -18,7 +18,7 @@ from matting_render.errors import InputError
 from matting_render.render import normals
 from matting_render.render.normals import read_shading_mesh, shading_mesh
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = Path(__file__).resolve().parent.parent / "configs" / "datasets"
 
 
 def _corner_face_normals(s):

@@ -23,7 +23,7 @@ from bop_fixture import write_fixture
 from click.testing import CliRunner
 
 REPO = Path(__file__).resolve().parent.parent
-CFG = REPO / "configs" / "demo.yaml"
+CFG = REPO / "configs" / "datasets" / "demo.yaml"
 SMALL_NET = ["--set", "data.input_res=64", "--set", "model.head_channels=32", "--set", "data.n_model_points=100",
              "--batch-size", "2", "--device", "cpu"]
 

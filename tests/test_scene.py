@@ -11,7 +11,7 @@ from matting_render.geometry import project
 from matting_render.scenes.common import model_geom, visible_fraction
 from matting_render.scenes.screen import sample_scene
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = Path(__file__).resolve().parent.parent / "configs" / "datasets"
 
 
 @pytest.fixture(scope="module")

@@ -221,7 +221,7 @@ def tabletop_dataset(tmp_path_factory):
 
     repo = Path(__file__).resolve().parent.parent
     tmp = tmp_path_factory.mktemp("tabletop")
-    data = yaml.safe_load((repo / "configs" / "demo.yaml").read_text())
+    data = yaml.safe_load((repo / "configs" / "datasets" / "demo.yaml").read_text())
     data["splits"] = {"train_pbr": {"views": 2, "seed": 1}}
     data["scene"] = {"kind": "tabletop", "distance_mm": [450, 550], "elevation_deg": [30, 50],
                      "objects_per_image": [2, 2], "distractors": [1, 1], "min_visible_fraction": 0.3,

@@ -22,7 +22,7 @@ from reflow6d.infer import Predictor
 from reflow6d.ranger import Ranger
 from reflow6d.train import apply_ablations, load_config, lr_factor, train
 
-CONFIG = "configs/reflow6d.yaml"
+CONFIG = "configs/train/reflow6d.yaml"
 
 
 def test_ranger_decreases_a_quadratic():
@@ -112,7 +112,7 @@ def overfit_data(tmp_path_factory):
     import yaml
 
     tmp = tmp_path_factory.mktemp("overfit")
-    data = yaml.safe_load(open("configs/demo.yaml").read())
+    data = yaml.safe_load(open("configs/datasets/demo.yaml").read())
     data["objects"] = ["mug_0"]   # the handle breaks the symmetry: every rotation error is meaningful
     data["camera"] = {"width": 128, "height": 96, "fx": 120.0, "fy": 120.0, "cx": 63.5, "cy": 47.5}
     data["splits"] = {"train_pbr": {"views": 8, "seed": 1}}

@@ -23,7 +23,7 @@ from reflow6d.config import (
 )
 from reflow6d.plots import Series, line_plot, plot_training_log
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = Path(__file__).resolve().parent.parent / "configs" / "train"
 CONFIG = CONFIGS / "reflow6d.yaml"
 
 # (override, the key its error must name)

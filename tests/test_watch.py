@@ -10,7 +10,7 @@ from matting_render.errors import InputError
 from reflow6d.packer import write_pack
 from reflow6d.train import load_config, train
 
-CONFIG = "configs/reflow6d.yaml"
+CONFIG = "configs/train/reflow6d.yaml"
 SETS = ["data.input_res=64", "model.head_channels=32", "train.log_every=1", "train.batch_size=2",
         "data.n_model_points=100", "train.warmup_iters=2", "data.color_jitter=0", "train.device=cpu"]
 

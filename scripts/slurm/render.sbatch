@@ -3,8 +3,8 @@
 # (a shared file system), and the shards merge into the dataset one unsharded run writes. Then the finaliser
 # checks that nothing is missing and writes the merged scene JSONs:
 #
-#   jid=$(sbatch --parsable scripts/slurm/render.sbatch configs/tod.yaml /shared/tod [render options])
-#   sbatch --dependency=afterok:$jid scripts/slurm/finalise.sbatch render configs/tod.yaml /shared/tod [same options]
+#   jid=$(sbatch --parsable scripts/slurm/render.sbatch configs/datasets/tod.yaml /shared/tod [render options])
+#   sbatch --dependency=afterok:$jid scripts/slurm/finalise.sbatch render configs/datasets/tod.yaml /shared/tod [same options]
 #
 # Render options (--views, --workers, --models-dir, --device, ...) go to `matting-render render`: give the
 # finaliser the same ones. A rerun of the whole array with the same arguments renders only what is missing.

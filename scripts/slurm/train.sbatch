@@ -4,7 +4,7 @@
 # --device cpu). reflow6d.train reads torchrun's RANK / LOCAL_RANK / WORLD_SIZE / MASTER_ADDR; batch_size is per
 # process, so the global batch is batch_size x processes.
 #
-#   sbatch scripts/slurm/train.sbatch --data /shared/tod --config configs/reflow6d.yaml --out runs/tod [train options]
+#   sbatch scripts/slurm/train.sbatch --data /shared/tod --config configs/train/reflow6d.yaml --out runs/tod [train options]
 #   sbatch --nodes=1 --export=ALL,NPROC=2 scripts/slurm/train.sbatch --data D --out R --device cpu ...   # CPU
 #
 # Every argument goes to `reflow6d train`. --resume continues from OUT/last.pt (a requeued job: add it).

@@ -1,7 +1,7 @@
 # ReFlow6D training config (docs/CONFIG.md). Every key is checked: an unknown key, a wrong type or a value out of
 # range stops with exit code 2. Another file may start from this one with `base: reflow6d.yaml` (reflow6d_cpu.yaml).
 # Numbers follow GDR-Net / GDRNPP and the ReFlow6D paper (../shared/REFERENCE.md).
-# CPU runs: configs/reflow6d_cpu.yaml (bench/train_speed.py has the timings).
+# CPU runs: configs/train/reflow6d_cpu.yaml (bench/train_speed.py has the timings).
 # Short runs: scale train.warmup_iters (absolute) with train.iterations.
 model:
   backbone: resnet18        # resnet18 | resnet34 | timm:<name> (e.g. timm:convnext_base, needs timm)
