@@ -43,8 +43,9 @@ RUNS = REPO / "runs" / "learner_recipe"
 MODEL_CONFIG = REPO / "configs" / "train" / "reflow6d_cpu.yaml"
 STAGES = (1500, 3000, 4500, 6000, 7500, 9000)
 ROT_WINDOW = 300                  # training rotation error: mean over the last 300 iterations of a stage
+# data.bg_bank 0: a fresh background per sample in every arm, as the first arms were trained (the bank came later)
 SCHEDULE = {"train.iterations": 9000, "train.batch_size": 8, "train.ckpt_every": 500, "train.log_every": 10,
-            "train.grad_share_every": 100, "train.seed": 0, "train.device": "cpu"}
+            "train.grad_share_every": 100, "train.seed": 0, "train.device": "cpu", "data.bg_bank": 0}
 # the code before issue 11 and the settings of its 78.9-AR single-object run (docs/ACCURACY.md)
 CONTROL_COMMIT = "0c59c59f8181044b7b2fad94eb745a2a97eb8eec"
 CONTROL_SETS = {"train.iterations": 9000, "train.lr": 3e-4, "train.warmup_iters": 300, "train.ckpt_every": 500,
@@ -54,7 +55,7 @@ CONTROL_SETS = {"train.iterations": 9000, "train.lr": 3e-4, "train.warmup_iters"
 # the same term), GDRNPP's augmentation, raw flow into Patch-PnP, PyTorch's init, lr 8e-4 with 100 warm-up steps
 BEFORE = {"loss.rot": 1 / 3, "data.color_jitter": 0.8, "data.bg_replace": 0.5, "model.pnp_flow": "raw",
           "model.pnp_init": "torch", "model.pnp_detach": False, "train.lr": 8e-4, "train.warmup_iters": 100,
-          "train.pnp_gt_iters": 0}
+          "train.pnp_gt_iters": 0, "loss.flow_unit": "px"}
 FIXED = dict(BEFORE, **{"loss.rot": 1.0})          # PyPMLoss at the reference's scale
 NOAUG = dict(FIXED, **{"data.color_jitter": 0.0, "data.bg_replace": 0.0})   # the authors' augmentation
 NOAUG_TANH = dict(NOAUG, **{"model.pnp_flow": "tanh"})
@@ -71,6 +72,10 @@ ARMS = {
     "noaug_tanh_rot3": ("noaug_tanh with rotation weight 3", dict(NOAUG_TANH, **{"loss.rot": 3.0})),
     "bg_tanh": ("pm3 + background change 0.5 without colour, bounded flow", dict(FIXED, **{
         "data.color_jitter": 0.0, "model.pnp_flow": "tanh"})),
+    "noaug_tanh_flowmap": ("noaug_tanh with the flow term in fractions of the map (as before issue 11)",
+                           dict(NOAUG_TANH, **{"loss.flow_unit": "map"})),
+    "flowmap": ("pm3 (GDRNPP's augmentation) with the flow term in fractions of the map",
+                dict(FIXED, **{"loss.flow_unit": "map"})),
     "control": ("the code before issue 11 (its lr 3e-4 single-object recipe)", CONTROL_SETS),
 }
 
@@ -97,12 +102,7 @@ def prepare_data() -> Path:
 
 def arm_hash(arm: str, pack_hash: str) -> str:
     """What makes an arm: its resolved training config (every key of the base chain), the pack and the data."""
-    if arm == "control":
-        cfg = {"commit": CONTROL_COMMIT, "sets": sets_of(arm)}
-    else:
-        from reflow6d.config import load_config
-
-        cfg = load_config(MODEL_CONFIG, sets_of(arm)).to_dict()
+    cfg = {"commit": CONTROL_COMMIT, "sets": sets_of(arm)} if arm == "control" else resolved(arm)
     text = json.dumps({"config": cfg, "pack": pack_hash, "data": DATA_CONFIG.read_text()}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -128,9 +128,40 @@ def add_record(rec: dict) -> None:
         os.replace(tmp, LEDGER)
 
 
-def have(arm: str, stage: int, h: str) -> bool:
-    return any(r["arm"] == arm and r["iterations"] == stage and r["config_hash"] == h
-               for r in read_ledger()["records"])
+def resolved(arm: str) -> dict:
+    """The arm's training config as `reflow6d train` resolves it (every key of the base chain)."""
+    from reflow6d.config import load_config
+
+    return load_config(MODEL_CONFIG, sets_of(arm)).to_dict()
+
+
+def record_config(r: dict) -> dict | None:
+    """The resolved config a record was trained with: its own, or (records written before they kept it) its
+    run folder's config.yaml."""
+    if "config" in r:
+        return r["config"]
+    f = RUNS / r["arm"] / "config.yaml"
+    if not f.is_file():
+        return None
+    import yaml
+
+    return yaml.safe_load(f.read_text())
+
+
+def have(arm: str, stage: int, pack_hash: str) -> bool:
+    """The ledger holds this arm's stage, trained on this pack with the arm's config: every key both configs have
+    is equal (a key added to the code since, at a value that keeps the old behaviour, does not count)."""
+    from reflow6d.train import config_changes
+
+    for r in read_ledger()["records"]:
+        if r["arm"] != arm or r["iterations"] != stage or r["pack"] != pack_hash:
+            continue
+        if arm == "control":
+            return r["config_hash"] == arm_hash(arm, pack_hash)
+        trained = record_config(r)
+        if trained is not None and config_changes(trained, resolved(arm)) is None:
+            return True
+    return False
 
 
 def log_stats(log_csv: Path, stage: int) -> dict:
@@ -157,6 +188,7 @@ def record(arm: str, stage: int, h: str, pack_hash: str, metrics: dict, stats: d
             "AR_MSSD": s["AR_MSSD"], "AR_MSPD": s["AR_MSPD"], "ADD(-S) 0.1d": s["ADD(-S) 0.1d"],
             "re_median_deg": s["re_median_deg"], "te_median_mm": s["te_median_mm"], **stats,
             "config_hash": h, "pack": pack_hash, "threads": threads,
+            "config": None if arm == "control" else resolved(arm),
             "target_AR": [round(t["AR"], 4) for t in target_scores(metrics)] if "instances" in metrics else None,
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform()}}
@@ -164,9 +196,18 @@ def record(arm: str, stage: int, h: str, pack_hash: str, metrics: dict, stats: d
 
 # ------------------------------------------------------------------------------------------------------ arms
 def run_folder(arm: str, h: str) -> Path:
+    """The arm's run folder, emptied first when it holds a run of another config (its config.yaml differs in a
+    key both have; control: its hash marker differs), so that an arm is only ever continued, never mixed."""
+    from reflow6d.train import config_changes
+
     out = RUNS / arm
     marker = out / "run_hash"
-    if out.exists() and (not marker.is_file() or marker.read_text().strip() != h):
+    if arm == "control":
+        stale = marker.is_file() and marker.read_text().strip() != h
+    else:
+        trained = record_config({"arm": arm})
+        stale = trained is not None and config_changes(trained, resolved(arm)) is not None
+    if out.exists() and stale:
         print(f"{arm}: {out} was trained with another config; starting it anew", flush=True)
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -177,7 +218,7 @@ def run_folder(arm: str, h: str) -> Path:
 def run_arm(arm: str, pack: Path, pack_hash: str, until: int, threads: int) -> None:
     h = arm_hash(arm, pack_hash)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    todo = [s for s in STAGES if s <= until and not have(arm, s, h)]
+    todo = [s for s in STAGES if s <= until and not have(arm, s, pack_hash)]
     if not todo:
         print(f"{arm}: in the ledger up to {until}, skipped", flush=True)
         return
