@@ -251,47 +251,61 @@ def control_tree() -> Path:
 
 
 def run_control(out: Path, h: str, pack_hash: str, stages: list[int], env: dict, threads: int) -> None:
-    """The old code has no --stop-at: one training to 9000 whose checkpoint is copied at each stage, then each
-    copy scored by the old `evaluate` (BOP folder, no pack: the old loader reads the dataset itself)."""
+    """The old code has no --stop-at: one training to 9000 (resumed from last.pt when there is one) whose checkpoint
+    is copied at each stage and scored by the old `evaluate` as soon as it appears, while training goes on (BOP
+    folder, no pack: the old loader reads the dataset itself)."""
     tree = control_tree()
     env = dict(env, PYTHONPATH=str(tree))
     snaps = out / "snaps"
     snaps.mkdir(exist_ok=True)
-    args = ["-m", "reflow6d.cli", "train", "--data", DATA, "--config", tree / "configs" / "train" / "reflow6d_cpu.yaml",
+    args = ["-m", "reflow6d.cli", "train", "--data", DATA, "--config", tree / "configs" / "reflow6d_cpu.yaml",
             "--out", out] + [a for s in sets_of("control") for a in ("--set", s)]
     if (out / "last.pt").is_file():
         args.append("--resume")
     proc = subprocess.Popen([sys.executable, *map(str, args)], cwd=tree, env=env)
-    while proc.poll() is None:
-        time.sleep(20)
+    todo = list(stages)
+    while todo:
+        running = proc.poll() is None
         _snapshot(out, snaps)
-    _snapshot(out, snaps)
-    if proc.returncode != 0:
+        for stage in [s for s in todo if (snaps / f"it{s}.pt").is_file()]:
+            _score_control(out, snaps / f"it{stage}.pt", stage, h, pack_hash, env, tree, threads)
+            todo.remove(stage)
+        if not running:
+            break
+        time.sleep(20)
+    if proc.wait() != 0:
         fail(f"error: control training failed (exit {proc.returncode})")
-    for stage in stages:
-        snap = snaps / f"it{stage}.pt"
-        if not snap.is_file():
-            continue
-        ev = out / f"eval_{stage}"
-        py("-m", "reflow6d.cli", "evaluate", "--data", DATA, "--split", "test", "--checkpoint", snap, "--out", ev,
-           "--device", "cpu", env=env, cwd=tree)
-        rec = record("control", stage, h, pack_hash, json.loads((ev / "metrics.json").read_text()),
-                     log_stats(out / "log.csv", stage), threads)
-        add_record(rec)
-        print(f"control @ {stage}: AR {100 * rec['AR']:.1f}", flush=True)
+
+
+def _score_control(out: Path, snap: Path, stage: int, h: str, pack_hash: str, env: dict, tree: Path,
+                   threads: int) -> None:
+    ev = out / f"eval_{stage}"
+    py("-m", "reflow6d.cli", "evaluate", "--data", DATA, "--split", "test", "--checkpoint", snap, "--out", ev,
+       "--device", "cpu", env=env, cwd=tree)
+    rec = record("control", stage, h, pack_hash, json.loads((ev / "metrics.json").read_text()),
+                 log_stats(out / "log.csv", stage), threads)
+    add_record(rec)
+    print(f"control @ {stage}: AR {100 * rec['AR']:.1f}, re median {rec['re_median_deg']:.1f} deg, training "
+          f"rotation error {rec['train_rot_err_deg']:.1f} deg", flush=True)
+
+
+_SEEN: dict = {}    # last.pt -> the mtime it was last read at
 
 
 def _snapshot(out: Path, snaps: Path) -> None:
-    """Copy last.pt to snaps/itN.pt when it holds a stage's iteration N (read from the file's own record)."""
+    """Copy last.pt to snaps/itN.pt when it holds a stage's iteration N (read from the file's own record, memory-
+    mapped, only when the file changed)."""
     last = out / "last.pt"
-    if not last.is_file():
+    if not last.is_file() or _SEEN.get(last) == last.stat().st_mtime:
         return
     import torch
 
+    mtime = last.stat().st_mtime
     try:
-        it = int(torch.load(last, map_location="cpu", weights_only=False)["iteration"])
+        it = int(torch.load(last, map_location="cpu", weights_only=False, mmap=True)["iteration"])
     except Exception:  # noqa: BLE001 -- being replaced right now: the next poll reads it
         return
+    _SEEN[last] = mtime
     if it in STAGES and not (snaps / f"it{it}.pt").is_file():
         shutil.copyfile(last, snaps / f"it{it}.pt.tmp")
         os.replace(snaps / f"it{it}.pt.tmp", snaps / f"it{it}.pt")
