@@ -13,6 +13,11 @@ white = 1) for each of `captures` captures, clipped and quantised to 8 bits.
 coverage: valid fraction of the pixels that see the screen; valid-but-wrong: valid and landing more than 1 px from
 the truth, as a fraction of all pixels (mean over the draws; worst draw beside it); median error: of valid pixels
 that see the screen; off-screen valid: valid fraction of the pixels 3 px or more from any that sees the screen.
+Second table, every precision (flow_coarse.exr, uncertainty.exr; docs/FORMATS.md, "Precision"): decoded at
+<= 4 px: fraction of the pixels that see the screen decoded with a stated precision of 4 px or better on both
+axes; wrong beyond precision: decoded pixels whose landing point misses the truth by more than the stated
+precision on either axis, as a fraction of all pixels. Valid pixels decode bit for bit as before this change, so
+the valid column is the before number of the same run.
 """
 from __future__ import annotations
 
@@ -140,14 +145,25 @@ def measure(cs, scene, blur, noise, captures, seeds, packed=False) -> dict:
         dt = time.perf_counter() - t0
         err = np.hypot(m.flow[..., 0] + u - q[..., 0], m.flow[..., 1] + v - q[..., 1])
         wrong = m.valid & (err > 1.0)
+        # every decoded pixel (valid or coarse) against the precision it states, per axis
+        beyond = m.decoded & ((np.abs(m.coarse_flow[..., 0] + u - q[..., 0]) > m.precision[..., 0])
+                              | (np.abs(m.coarse_flow[..., 1] + v - q[..., 1]) > m.precision[..., 1]))
+        prec = m.precision.max(-1)
         draws.append({"coverage": (m.valid & lit).sum() / lit.sum(), "wrong": wrong.mean(),
                       "wrong_of_valid": wrong.sum() / max(m.valid.sum(), 1), "err": err[m.valid & lit],
-                      "offscreen_valid": m.valid[far].mean(), "decode_s": dt})
+                      "offscreen_valid": m.valid[far].mean(), "decode_s": dt,
+                      "coverage_4px": (m.decoded & lit & (prec <= 4.0)).sum() / lit.sum(),
+                      "coverage_decoded": (m.decoded & lit).sum() / lit.sum(),
+                      "beyond_precision": beyond.mean(), "offscreen_decoded": m.decoded[far].mean(),
+                      "prec": prec[m.decoded & lit]})
     errs = np.concatenate([d["err"] for d in draws])
-    row = {k: float(np.mean([d[k] for d in draws])) for k in draws[0] if k != "err"}
+    precs = np.concatenate([d["prec"] for d in draws])
+    row = {k: float(np.mean([d[k] for d in draws])) for k in draws[0] if k not in ("err", "prec")}
     return dict(row, blur=blur, noise=noise, captures=captures, packed=packed,
                 wrong_max=float(max(d["wrong"] for d in draws)),
-                median_err=float(np.median(errs)) if len(errs) else None)
+                beyond_precision_max=float(max(d["beyond_precision"] for d in draws)),
+                median_err=float(np.median(errs)) if len(errs) else None,
+                median_precision=float(np.median(precs)) if len(precs) else None)
 
 
 def table(rows: list[dict]) -> str:
@@ -158,6 +174,20 @@ def table(rows: list[dict]) -> str:
         lines.append(f"| {r['texel']:g} | {r['blur']:g} | {r['noise']:g} | {r['captures']} "
                      f"| {100 * r['coverage']:.1f} % | {100 * r['wrong']:.3f} % | {100 * r['wrong_max']:.3f} % "
                      f"| {100 * r['wrong_of_valid']:.2f} % | {med} | {100 * r['offscreen_valid']:.2f} % |")
+    return "\n".join(lines)
+
+
+def coarse_table(rows: list[dict]) -> str:
+    """Every precision (flow_coarse.exr + uncertainty.exr) beside the full-precision coverage (valid, as before)."""
+    lines = ["| texel px | blur px | noise | captures | valid (full precision, as before) | decoded at <= 4 px "
+             "| decoded at any precision | median stated precision px | wrong beyond precision (of all px) "
+             "| worst draw | off-screen decoded |", "|" + "---|" * 11]
+    for r in rows:
+        med = "-" if r["median_precision"] is None else f"{r['median_precision']:g}"
+        lines.append(f"| {r['texel']:g} | {r['blur']:g} | {r['noise']:g} | {r['captures']} "
+                     f"| {100 * r['coverage']:.1f} % | {100 * r['coverage_4px']:.1f} % "
+                     f"| {100 * r['coverage_decoded']:.1f} % | {med} | {100 * r['beyond_precision']:.3f} % "
+                     f"| {100 * r['beyond_precision_max']:.3f} % | {100 * r['offscreen_decoded']:.2f} % |")
     return "\n".join(lines)
 
 
@@ -187,15 +217,18 @@ def main():
                         continue
                     rows.append(dict(measure(cs, scene, blur, noise, n, args.seeds), texel=texel))
                     print(f"  texel {texel:g} blur {blur:g} noise {noise:g} captures {n}: coverage "
-                          f"{100 * rows[-1]['coverage']:.1f} % wrong {100 * rows[-1]['wrong']:.3f} %", flush=True)
-    text = table(rows)
-    print(text)
+                          f"{100 * rows[-1]['coverage']:.1f} % wrong {100 * rows[-1]['wrong']:.3f} %; at <= 4 px "
+                          f"{100 * rows[-1]['coverage_4px']:.1f} %, beyond precision "
+                          f"{100 * rows[-1]['beyond_precision']:.3f} %", flush=True)
+    text, coarse = table(rows), coarse_table(rows)
+    print(text + "\n\n" + coarse)
     machine = {"cpu_count": os.cpu_count(), "platform": platform.platform()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"width": W, "height": H, "code": cs.to_dict(), "seeds": args.seeds,
                                "command": " ".join(["bench/decode_noise.py"] + sys.argv[1:]),
-                               "machine": machine, "rows": rows, "table": text}, indent=2))
+                               "machine": machine, "rows": rows, "table": text,
+                               "coarse_table": coarse}, indent=2))
     print(f"wrote {out}")
 
 
