@@ -496,6 +496,35 @@ def test_photos_through_a_reference_decode_coarse_with_honest_precision():
     assert not m.decoded[~screen.trusted].any()
 
 
+def test_a_reference_blurred_past_its_finest_bits_is_fitted_to_its_coarse_codes():
+    """1-px texels, blur 1.5 px and noise 0.05 in both captures: no pixel of the reference is valid, so the screen
+    map is fitted to the middles of its 2-texel hulls (rms within 0.5 px + 0.82 texel), and behind the disc that
+    shifts the view by (4, -3) px most pixels come out at <= 4 px, honest off the rim."""
+    import cv2
+
+    from matting_render.matte.decode import fit_screen_map
+    cs, size, a = CodeSpace(96, 72), (110, 84), np.deg2rad(4)
+    H_true = np.array([[np.cos(a), -np.sin(a), 9.0], [np.sin(a), np.cos(a), 5.0], [1e-4, 5e-5, 1.0]])
+    v, u = np.mgrid[0:84, 0:110]
+    disc = (u - 55.0) ** 2 + (v - 42.0) ** 2 < 16.0 ** 2
+    rng = np.random.default_rng(0)
+
+    def shoot(frames):
+        return {k: np.rint(np.clip(cv2.GaussianBlur(f, (0, 0), 1.5) + rng.normal(0, 0.05, f.shape), 0, 1)
+                           * 255).astype(np.float32) / 255 for k, f in frames.items()}
+
+    ref_man, ref_frames = photo_frames(cs, H_true, size)
+    screen = fit_screen_map(ref_man, shoot(ref_frames))
+    assert screen.inlier_fraction > 0.95 and screen.rms_px < 0.5 + 0.82 and screen.trusted.mean() > 0.6
+    man, frames = photo_frames(cs, H_true, size, shift=(4.0, -3.0), region=disc, gain=0.8)
+    m = decode(man, shoot(frames), reference=screen)
+    rim = (cv2.distanceTransform(disc.astype(np.uint8), cv2.DIST_L2, 5)
+           + cv2.distanceTransform((~disc).astype(np.uint8), cv2.DIST_L2, 5)) < 3
+    beyond = beyond_precision(m, np.where(disc[..., None], [4.0, -3.0], 0.0))
+    assert not m.valid[disc].any() and (m.decoded & disc & (m.precision.max(-1) <= 4)).sum() > 0.9 * disc.sum()
+    assert not (beyond & ~rim).any() and beyond.mean() <= 0.002
+
+
 def test_decode_command_writes_the_coarse_flow_and_its_uncertainty(tmp_path):
     """Through the command line: flow_coarse.exr and uncertainty.exr beside flow.exr, as decode gives them (EXRs
     that OpenCV reads); a corrupt frame is one line naming it, exit 2, no traceback, nothing written."""

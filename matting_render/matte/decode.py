@@ -360,22 +360,29 @@ def fit_screen_map(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions
     import cv2
 
     where = man.get("_path", "manifest.json")
-    _, codes, trusted, lum = read_codes(man, frames, opts)
+    _, codes, trusted, lum, coarse = read_all(man, frames, opts)
     x0, y0, x1, y1 = man["roi"]
     v, u = np.mgrid[y0:y1, x0:x1]
-    idx = np.flatnonzero(trusted)
+    src_x, src_y, half, points = codes["x"], codes["y"], 0.5, trusted   # half: quantisation, +- texels per axis
+    if np.count_nonzero(trusted) < 100 and coarse is not None:
+        # blurred past its finest bits: fitted to the middles of hulls of 2 texels (+- 1); the screen is seen
+        # wherever the coarse decode reads it
+        one = coarse.decoded & (coarse.hi["x"] - coarse.lo["x"] <= 1) & (coarse.hi["y"] - coarse.lo["y"] <= 1)
+        if np.count_nonzero(one) >= 100:
+            src_x, src_y, half, points, trusted = coarse.centre("x"), coarse.centre("y"), 1.0, one, coarse.decoded
+    idx = np.flatnonzero(points)
     if len(idx) < 100:
         raise InputError(where, f"reference: only {len(idx)} pixels see a readable screen (need 100)")
     idx = idx[:: max(1, len(idx) // 200_000)]
-    src = np.stack([codes["x"].ravel()[idx], codes["y"].ravel()[idx]], -1).astype(np.float64)
+    src = np.stack([src_x.ravel()[idx], src_y.ravel()[idx]], -1).astype(np.float64)
     dst = np.stack([u.ravel()[idx], v.ravel()[idx]], -1).astype(np.float64)
 
     def fit_error(H):
-        """(pixels per texel, residual per point, inliers: within half a texel diagonal plus a pixel)."""
+        """(pixels per texel, residual per point, inliers: within a quantisation diagonal plus a pixel)."""
         scale = float(np.sqrt(abs(np.linalg.det(H[:2, :2] / H[2, 2]))))
         qx, qy = apply_homography(H, src[:, 0], src[:, 1])
         resid = np.hypot(qx - dst[:, 0], qy - dst[:, 1])
-        return scale, resid, resid < 1.0 + 0.75 * scale
+        return scale, resid, resid < 1.0 + 1.5 * half * scale
 
     # Integer texels make every correspondence off by up to half a texel, which misleads 4-point RANSAC samples:
     # RANSAC only finds a start, then least squares over the points within reach of quantisation refines it.
@@ -391,8 +398,8 @@ def fit_screen_map(man: dict, frames: dict[str, np.ndarray], opts: DecodeOptions
     scale, resid, inl = fit_error(H)
     inlier_fraction = float(inl.mean())
     rms = float(np.sqrt(np.mean(resid[inl] ** 2))) if inl.any() else float("inf")
-    # Integer texels alone leave 0.41 texel rms (uniform +-0.5 per axis); allow half a pixel more.
-    if inlier_fraction < 0.9 or rms > 0.5 + 0.41 * scale:
+    # Integer texels alone leave 0.41 texel rms (uniform +-0.5 per axis; +-1: 0.82); allow half a pixel more.
+    if inlier_fraction < 0.9 or rms > 0.5 + 0.41 * 2 * half * scale:
         raise InputError(where, f"reference: the screen is not one homography away from the image "
                                 f"(rms {rms:.2f} px, {100 * inlier_fraction:.0f} % inliers); undistort the "
                                 f"photos first and keep the camera and monitor still")
