@@ -11,7 +11,7 @@ import numpy as np
 from .config import RenderConfig, load_config
 from .crosscheck.compare import DEFAULT_THRESHOLDS, RHO_OUTLIER_Z, crosscheck_dataset, report_table
 from .crosscheck.mitsuba_setup import AUTO_VARIANTS
-from .dataset.annotate import REPORT, Options, annotate_dataset
+from .dataset.annotate import REPORT, Options, annotate_dataset, options_with_overrides
 from .dataset.annotate_records import summarize, summary_table
 from .dataset.writer import render_dataset
 from .matte.decode import DecodeOptions, decode_folder
@@ -125,9 +125,12 @@ def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, de
               help="Exit 1 when an instance's silhouette IoU with mask/ is below this (after writing everything).")
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help=f"[default: DATASET/{REPORT}]")
 @click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True, help=DEVICE_HELP)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Set a key annotate shares with a dataset config, checked as there (render.rho_samples=32, "
+                   "render.ior=1.45, scene.screen_offset_mm=120, ...); applied after the options; repeatable.")
 def annotate_cmd(dataset, split, models_dir, obj_ids, min_visib, screen_offset_mm, screen_depth_mm, ior,
                  rho_samples, rho_noise_threshold, rho_estimator, stack_frames, code_subpixel, code_margin,
-                 crease_deg, workers, shard, resume, chunk, repair, min_iou, report, device):
+                 crease_deg, workers, shard, resume, chunk, repair, min_iou, report, device, overrides):
     """Refractive mattes (flow, rho, xyz, mask_matte) for the GT poses of an existing BOP dataset."""
     if screen_offset_mm is not None and screen_depth_mm is not None:
         raise click.UsageError("give --screen-offset-mm or --screen-depth-mm, not both")
@@ -135,6 +138,7 @@ def annotate_cmd(dataset, split, models_dir, obj_ids, min_visib, screen_offset_m
                    screen_depth_mm=screen_depth_mm, ior=ior, crease_deg=crease_deg, models_dir=models_dir,
                    repair=repair, recipe=MatteRecipe(rho_samples, rho_noise_threshold, stack_frames, rho_estimator,
                                                      code_subpixel, code_margin))
+    opts = options_with_overrides(opts, overrides)
     res = annotate_dataset(dataset, split, opts, obj_ids, min_visib, workers, parse_shard(shard), resume, chunk,
                            report, device=device)
     echo_result(dataset, split, res)

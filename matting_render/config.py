@@ -272,6 +272,11 @@ def _parse_render(P: Path, data) -> RenderConfig:
     return render
 
 
+def parse_render_section(source, data) -> RenderConfig:
+    """A `render:` mapping checked as a dataset config's (annotate's `--set render.KEY=VALUE`)."""
+    return _parse_render(Path(str(source)), data)
+
+
 def check_camera_ranges(where: str, distance_mm, elevation_deg, roll_deg) -> None:
     """One line naming the first impossible range (`where`: the config file or caller)."""
     for key, (lo, hi), low, high in (("distance_mm", distance_mm, 1e-9, math.inf),

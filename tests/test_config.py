@@ -185,3 +185,51 @@ def test_one_matte_recipe_for_render_annotate_and_the_blender_job():
     for f in dataclasses.fields(MatteRecipe):
         assert "--" + f.name.replace("_", "-") in help_text
     assert set(Options().settings()) >= {f.name for f in dataclasses.fields(MatteRecipe)}
+
+
+# ------------------------------------------------------------------------------------------------ the config tree
+def test_a_dataset_config_starts_from_its_base_and_takes_set_overrides_at_any_depth():
+    tod, table = load_config(CONFIGS / "tod.yaml"), load_config(CONFIGS / "tod_tabletop.yaml")
+    assert table.camera == tod.camera and table.objects == tod.objects      # from the base
+    assert table.scene.kind == "tabletop" and table.render.rgb_samples == 8  # its own
+    c = load_config("tod", overrides=["splits.test.views=3", "scene.distance_mm=[300, 400]", "camera.width=640"])
+    assert c.splits["test"].views == 3 and tuple(c.scene.distance_mm) == (300.0, 400.0) and c.camera.width == 640
+    for bad, says in (("camera.width=-1", "camera.width: must be >= 1"), ("camera.widht=5", "unknown key 'widht'"),
+                      ("render.ior=nan", "render.ior"), ("camera.width.px=5", "not a section"),
+                      ("camera=5", "SECTION.KEY=VALUE")):
+        with pytest.raises(InputError) as e:
+            load_config("tod", overrides=[bad])
+        assert e.value.path == f"--set {bad}" and says in e.value.problem
+
+
+def test_stock_configs_resolve_by_name_and_by_the_old_paths(tmp_path):
+    from matting_render.config_tree import STOCK, resolve_config
+
+    assert resolve_config("tod", "dataset") == STOCK["dataset"] / "tod.yaml"
+    assert resolve_config("configs/demo.yaml", "dataset") == STOCK["dataset"] / "demo.yaml"
+    assert resolve_config("reflow6d_cpu", "train") == STOCK["train"] / "reflow6d_cpu.yaml"
+    mine = tmp_path / "tod.yaml"
+    mine.write_text("name: mine\n")
+    assert resolve_config(mine, "dataset") == mine                  # a file wins over a stock name
+    assert resolve_config(tmp_path / "x" / "demo.yaml", "dataset") == tmp_path / "x" / "demo.yaml"
+    with pytest.raises(InputError, match="config file not found"):
+        load_config("no_such_config")
+
+
+def test_base_cycles_are_refused(tmp_path):
+    (tmp_path / "a.yaml").write_text("base: b.yaml\nname: a\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    with pytest.raises(InputError, match="base: cycle"):
+        load_config(tmp_path / "a.yaml")
+
+
+def test_annotate_set_takes_the_keys_it_shares_with_a_dataset_config():
+    from matting_render.dataset.annotate import Options, options_with_overrides
+
+    o = options_with_overrides(Options(), ["render.rho_samples=32", "render.ior=1.45", "scene.screen_offset_mm=120"])
+    assert (o.recipe.rho_samples, o.ior, o.screen_offset_mm) == (32, 1.45, 120.0)
+    for bad, says in (("render.rho_samples=0", "must be >= 1"), ("render.ior=nan", "render.ior"),
+                      ("scene.screen_offset_mm=-1", "must be > 0"), ("train.lr=1", "annotate takes")):
+        with pytest.raises(InputError) as e:
+            options_with_overrides(Options(), [bad])
+        assert e.value.path == f"--set {bad}" and says in e.value.problem

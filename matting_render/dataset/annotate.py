@@ -59,6 +59,40 @@ class Options:
         return d
 
 
+# what annotate's `--set` may change: the dataset config keys it shares (docs/ANNOTATE.md)
+SET_KEYS = {"render": tuple(f.name for f in dataclasses.fields(MatteRecipe)) + ("ior", "crease_deg"),
+            "scene": ("screen_offset_mm", "screen_depth_mm")}
+
+
+def options_with_overrides(opts: Options, overrides) -> Options:
+    """`opts` with `--set KEY=VALUE` texts applied (render.* and scene.* keys of SET_KEYS, checked as a dataset
+    config's); a bad one is one InputError naming it."""
+    from ..config import parse_render_section
+    from ..config_tree import parse_override
+    from ..validation import number
+
+    for text in overrides:
+        label = f"--set {text}"
+        key, value = parse_override(text, label)
+        section, _, name = key.partition(".")
+        if name not in SET_KEYS.get(section, ()):
+            known = ", ".join(f"{s}.{k}" for s, keys in SET_KEYS.items() for k in keys)
+            raise InputError(label, f"{key}: annotate takes {known}")
+        if section == "render":
+            current = {**dataclasses.asdict(opts.recipe), "crease_deg": opts.crease_deg}
+            current.update({} if opts.ior is None else {"ior": opts.ior}, **{name: value})
+            r = parse_render_section(label, current)
+            opts = dataclasses.replace(opts, recipe=r.matte, crease_deg=r.crease_deg,
+                                       ior=r.ior if "ior" in current else None)
+        else:
+            v = None if value is None and name == "screen_depth_mm" else number(label, key, value, float, 0.0,
+                                                                                 lo_open=True)
+            opts = dataclasses.replace(opts, **{name: v})
+    if opts.screen_depth_mm is not None and any(t.startswith("scene.screen_offset_mm") for t in overrides):
+        raise InputError("--set", "give scene.screen_offset_mm or scene.screen_depth_mm, not both")
+    return opts
+
+
 @dataclasses.dataclass(frozen=True)
 class Model:
     obj_id: int
