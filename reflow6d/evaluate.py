@@ -23,10 +23,10 @@ from .scoring import ImageView, ScoringModel, evaluate_estimates, gt_valid, load
 def run_predictor(predictor, scenes, jobs: dict, progress=True) -> list[dict]:
     """Pose estimates for the boxes `jobs` ({(scene_id, im_id): [(obj_id, box, detection score or None)]}, as
     target_boxes gives them); an estimate's score is its detection's, else the predictor's."""
-    from tqdm import tqdm
+    from .progress import bar
 
     estimates = []
-    for (scene_id, im_id), im_jobs in tqdm(sorted(jobs.items()), desc="predict", unit="img", disable=not progress):
+    for (scene_id, im_id), im_jobs in bar(sorted(jobs.items()), progress, desc="predict", unit="img"):
         sc = scenes[scene_id]
         rgb = read_image(bop.image_path(sc.dir, "rgb", im_id))
         t0 = time.perf_counter()
@@ -160,15 +160,14 @@ def pack_jobs(pack, predictors) -> dict:
 
 def _run_on_windows(predictor, jobs: dict, images: dict, progress=True) -> list[dict]:
     """run_predictor on a pack's windows: each box cropped from its window (timed, as predict times its crops)."""
-    from tqdm import tqdm
-
     from .data import crop_for_inference
     from .model import input_normalisation
+    from .progress import bar
 
     cfg = predictor.cfg.data
     norm = input_normalisation(predictor.cfg.model)
     estimates = []
-    for (scene_id, im_id), im_jobs in tqdm(sorted(jobs.items()), desc="predict", unit="img", disable=not progress):
+    for (scene_id, im_id), im_jobs in bar(sorted(jobs.items()), progress, desc="predict", unit="img"):
         im = images[(scene_id, im_id)][1]
         K = np.asarray(im["K"], np.float64).reshape(3, 3)
         t0 = time.perf_counter()

@@ -44,11 +44,11 @@ def _objects(ds, root, obj_ids, steps) -> tuple[dict, dict]:
 
 def _training_windows(ds, codec: str, progress: bool) -> dict:
     """The arrays of every training instance's window (records, RGB bytes, maps)."""
-    from tqdm import tqdm
+    from .progress import bar
 
     cfg = ds.cfg
     rows, rgb, parts = [], [], {k: [] for k in ("bits", "flow", "rho", "xyz", "regions")}
-    for i in tqdm(range(len(ds)), desc="pack train", unit="inst", disable=not progress):
+    for i in bar(range(len(ds)), progress, desc="pack train", unit="inst"):
         fr = dict(ds.load_frame(i))
         rec = ds.record(i, fr)
         fr["rgb"] = np.round(fr["rgb"] * 255).astype(np.uint8)          # the renders' 8 bits

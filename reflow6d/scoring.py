@@ -334,13 +334,13 @@ def score_estimates(head: dict, targets: list, view, models: dict, estimates: li
     """evaluate_estimates from what it read: `head` (dataset, split, targets, image_width of the result), the
     targets, `view(scene_id, im_id, im_targets, want_depth)` -> ImageView of a target image, and the ScoringModel of
     each target object (`models`). A dataset folder or a pack (reflow6d.pack) provides them."""
-    from tqdm import tqdm
+    from .progress import bar
 
     by_key = _estimates_by_key(estimates)
     scores = _Scores({k: [] for k in KINDS}, [[] for _ in vsd_taus])
     have_vsd = vsd          # turns False at the first image without a depth file
     items = sorted(_targets_by_image(targets).items())
-    for (scene_id, im_id), im_targets in tqdm(items, desc="evaluate", unit="img", disable=not progress):
+    for (scene_id, im_id), im_targets in bar(items, progress, desc="evaluate", unit="img"):
         image = view(scene_id, im_id, im_targets, have_vsd)
         have_vsd = have_vsd and image.depth is not None
         for obj_id, inst_count in sorted(im_targets.items()):

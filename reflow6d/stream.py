@@ -53,8 +53,9 @@ class SkippingSampler:
 class DataStream:
     """Batches forever, epoch after epoch (reshuffled), with a state a checkpoint stores: the epoch, the batches
     drawn in it, the shuffling generator as the epoch began, the augmentation generator and torch's. Restored, a
-    killed run draws exactly the batches the uninterrupted run would have (one process, data.num_workers 0; with
-    worker processes or DDP the order of the instances is restored and the augmentation streams start anew)."""
+    killed run draws exactly the batches the uninterrupted run would have (data.num_workers 0; under torchrun the
+    checkpoint holds every rank's state; with worker processes the order of the instances is restored and the
+    augmentation streams start anew)."""
 
     def __init__(self, loader, sampler: SkippingSampler):
         self.loader, self.sampler = loader, sampler

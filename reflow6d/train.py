@@ -23,6 +23,7 @@ from matting_render.errors import InputError
 
 from .checkpoint import save_checkpoint
 from .config import Config, apply_ablations, load_config  # noqa: F401 -- apply_ablations, load_config: re-exported
+from .distributed import DebugDump, gather, mean_over_ranks, world
 from .stream import DataStream, make_loader
 
 
@@ -176,6 +177,9 @@ def _resume(run: _Run, csv_path: Path) -> int:
     from .checkpoint import read_checkpoint
 
     st = read_checkpoint(run.ckpt_path, run.device, " to resume")
+    if st.get("weights_only"):
+        raise InputError(run.ckpt_path, "is an exported weights-only checkpoint (reflow6d export: no optimiser, "
+                                        "schedule or data stream): resume from the run's own last.pt")
     if list(st.get("obj_ids", [])) != list(run.obj_ids):
         raise InputError(run.ckpt_path, f"was trained on objects {st.get('obj_ids')}, this run has {run.obj_ids}: "
                                         "use another --out (or train without --resume)")
@@ -193,7 +197,10 @@ def _resume(run: _Run, csv_path: Path) -> int:
     if "optimizer" in st:
         run.optim.load_state_dict(st["optimizer"])
         run.sched.load_state_dict(st["scheduler"])
-    if "data_stream" in st:    # checkpoints before it: the data restart from the first batch
+    streams = st.get("data_stream_ranks") or []     # torchrun: one per rank, if the number of ranks is the same
+    if len(streams) == world() and run.rank < len(streams):
+        run.stream.restore(streams[run.rank])
+    elif "data_stream" in st:    # checkpoints before it: the data restart from the first batch
         run.stream.restore(st["data_stream"])
     if run.ema is not None and "ema_state_dict" in st:
         run.ema.load_state_dict(st["ema_state_dict"])
@@ -241,15 +248,17 @@ class CsvLog:
         self.close()
 
 
-def _log_row(run: _Run, done: int, out: dict, batch: dict, terms: dict, t0: float) -> dict:
+def _log_row(run: _Run, done: int, out: dict, batch: dict, terms: dict, t0: float) -> tuple[dict, dict]:
+    """(the row to log, this process's own values): under torchrun every rank calls it at the same iterations,
+    and the loss terms and rot_err_deg are the mean over the ranks (each rank's batch is the same size)."""
     from .data import T_UNIT
     from .losses import predicted_pose, rotation_errors_deg
 
     R_pred = predicted_pose({k: v.detach() for k, v in out.items()}, batch, T_UNIT)[0]
+    mine = {k: float(v.detach()) for k, v in terms.items()}
+    mine["rot_err_deg"] = float(rotation_errors_deg(R_pred, batch["R"], batch["obj_index"], run.ctx).mean())
     row = {"iteration": done, "lr": run.sched.get_last_lr()[0], "time_s": round(time.time() - t0, 3)}
-    row.update({k: float(v.detach()) for k, v in terms.items()})
-    row["rot_err_deg"] = float(rotation_errors_deg(R_pred, batch["R"], batch["obj_index"], run.ctx).mean())
-    return row
+    return row | mean_over_ranks(mine, run.device), mine
 
 
 # ------------------------------------------------------------------------------------------------ training
@@ -271,7 +280,8 @@ def gradient_shares(terms: dict, params) -> dict[str, float]:
 
 def _step(run: _Run, batch: dict, iteration: int = 0) -> tuple[dict, dict, dict]:
     """One optimiser step on `batch` (already on the device) at 0-based `iteration`: (network outputs, loss
-    terms, gradient shares: filled every train.grad_share_every iterations, on one process)."""
+    terms, gradient shares: filled every train.grad_share_every iterations on a run of one process; under
+    torchrun none, as before: they are a one-process diagnostic, measured on the bare module)."""
     import torch
 
     from .data import T_UNIT
@@ -301,32 +311,48 @@ def _step(run: _Run, batch: dict, iteration: int = 0) -> tuple[dict, dict, dict]
 def _loop(run: _Run, start: int, end: int, log: CsvLog, progress: bool) -> dict:
     """Iterations start .. end (train.iterations, or an earlier stop) of the train.iterations schedule: log every
     log_every (rank 0), checkpoint every ckpt_every. Returns the last row logged ({} if none)."""
-    from tqdm import tqdm
+    from .progress import bar as progress_bar
 
     tc, last, t0 = run.cfg.train, {}, time.time()
     total = end
+    dump = DebugDump.from_env(run.rank, run.model)
     run.net.train()
-    with tqdm(total=total, initial=start, desc="train", disable=not progress or run.rank != 0,
-              dynamic_ncols=True) as bar:
+    with progress_bar(total=total, initial=start, desc="train", enabled=progress and run.rank == 0,
+                      dynamic_ncols=True) as bar:
         for it, batch in zip(range(start, total), run.stream):
             batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
             out, terms, shares = _step(run, batch, it)
             bar.update(1)
             done = it + 1
-            # the first step is logged too: each term's starting magnitude shows the balance of the losses
-            if run.rank == 0 and (shares or done % tc.log_every == 0 or done in (total, start + 1)):
-                last = _log_row(run, done, out, batch, terms, t0) | shares
-                log.write(last)
-                if run.watch is not None:
-                    run.watch.logged(last, done)
-                bar.set_postfix(loss=f"{last['total']:.3f}", rot=f"{last['rot_err_deg']:.1f}")
+            # the first step is logged too: each term's starting magnitude shows the balance of the losses.
+            # Every rank reaches here at the same iterations (no shares under DDP): the row is a mean over ranks
+            mine = None
+            if shares or done % tc.log_every == 0 or done in (total, start + 1):
+                row, mine = _log_row(run, done, out, batch, terms, t0)
+                if run.rank == 0:
+                    last = row | shares
+                    log.write(last)
+                    if run.watch is not None:
+                        run.watch.logged(last, done)
+                    bar.set_postfix(loss=f"{last['total']:.3f}", rot=f"{last['rot_err_deg']:.1f}")
+            if dump is not None:
+                dump.step(done, batch, mine)
             if run.watch is not None and run.watch.due(done, total):
                 val = run.watch.validate(run.model, run.obj_ids, done, out, batch)
                 bar.set_postfix(loss=f"{last.get('total', 0):.3f}", val_AR=f"{100 * (val['AR'] or 0):.1f}")
-            if run.rank == 0 and done % tc.ckpt_every == 0 and done < total:
-                save_checkpoint(run.ckpt_path, run.model, run.cfg, run.obj_ids, done, run.optim, run.sched,
-                                run.objects, run.stream, run.ema)
+            if done % tc.ckpt_every == 0 and done < total:
+                _save(run, done)
+    if dump is not None:
+        dump.close()
     return last
+
+
+def _save(run: _Run, iteration: int) -> None:
+    """last.pt, written by rank 0; under torchrun every rank calls it (the ranks' data streams are gathered)."""
+    ranks = gather(run.stream.state())    # torchrun: each rank resumes its own shuffle and augmentation
+    if run.rank == 0:
+        save_checkpoint(run.ckpt_path, run.model, run.cfg, run.obj_ids, iteration, run.optim, run.sched,
+                        run.objects, run.stream, run.ema, extra={"data_stream_ranks": ranks} if ranks else None)
 
 
 def loss_balance(csv_path) -> dict[str, tuple[float, float]]:
@@ -386,9 +412,8 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
         if run.watch is not None:
             run.watch.close()
     final = max(start, end)
+    _save(run, final)
     if rank == 0:
-        save_checkpoint(run.ckpt_path, run.model, cfg, run.obj_ids, final, run.optim, run.sched, run.objects,
-                        run.stream, run.ema)
         if csv_path.is_file() and _have_module("matplotlib"):   # the learner machine has none: log.csv holds it
             from .plots import plot_training_log
 
