@@ -1,13 +1,15 @@
 """The checkpoint format (`last.pt`, `best.pt`), its one writer and reader: what `train` saves and `evaluate` /
 `predict` / `--resume` read. A checkpoint is a torch file of plain data and tensors: format, config (the full
 resolved training config), obj_ids, state_dict, iteration, t_unit, the objects' names and models_info fingerprint
-(OBJECT_FIELDS), and for resuming the optimiser, the schedule, the data stream and the EMA. docs/FORMATS.md.
+(OBJECT_FIELDS), and for resuming the optimiser, the schedule, the data stream (under torchrun each rank's) and
+the EMA. `reflow6d export` writes the weights-only part (export_checkpoint). docs/FORMATS.md.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -96,3 +98,27 @@ def save_checkpoint(path, model, cfg, obj_ids, iteration, optimizer=None, schedu
     state.update(extra or {})
     with io.atomic_target(path) as tmp:
         torch.save(state, tmp)
+
+
+# what an exported checkpoint keeps: what evaluate / predict need (infer.Predictor.from_checkpoint), no optimiser,
+# schedule, data stream or EMA
+EXPORT_FIELDS = ("format", "config", "obj_ids", "state_dict", "iteration", "t_unit") + OBJECT_FIELDS
+
+
+def export_checkpoint(path, out) -> dict:
+    """Write `out`, the weights-only copy of checkpoint `path` (EXPORT_FIELDS and "weights_only": True), which
+    `evaluate` and `predict` read as they read `path` and `--resume` refuses. Returns it."""
+    import torch
+
+    path, out = Path(path), Path(out)
+    if not path.is_file():
+        raise InputError(path, "checkpoint not found")
+    if out.resolve() == path.resolve():
+        raise InputError(out, "is the checkpoint itself: give another --out")
+    st = read_checkpoint(path)
+    if not isinstance(st, dict) or {"config", "obj_ids", "state_dict"} - set(st):
+        raise InputError(path, "not a reflow6d checkpoint (needs config, obj_ids, state_dict)")
+    slim = {k: st[k] for k in EXPORT_FIELDS if k in st} | {"weights_only": True}
+    with io.atomic_target(out) as tmp:
+        torch.save(slim, tmp)
+    return slim

@@ -1,5 +1,5 @@
-"""`reflow6d` command line: pack, train, evaluate, predict, demo (imported lazily: `--help` does not load torch).
-Without click (the learner machine): `python -m reflow6d.learner` (train and evaluate)."""
+"""`reflow6d` command line: pack, train, evaluate, predict, export, demo (imported lazily: `--help` does not load
+torch). Without click (the learner machine): `python -m reflow6d.learner` (train and evaluate)."""
 from matting_render.cli import make_group
 
 COMMANDS = {
@@ -7,6 +7,7 @@ COMMANDS = {
     "train": "reflow6d.commands:train_cmd",
     "evaluate": "reflow6d.commands:evaluate_cmd",
     "predict": "reflow6d.commands:predict_cmd",
+    "export": "reflow6d.commands:export_cmd",
     "demo": "reflow6d.commands:demo_cmd",
     "configs": "reflow6d.commands:configs_cmd",
 }

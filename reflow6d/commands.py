@@ -38,8 +38,10 @@ from .train import plan_runs, run_summary, train
 @click.option("--stop-at", type=click.IntRange(min=1), default=None, metavar="N",
               help="Stop after iteration N of the train.iterations schedule (checkpoint written); a later "
                    "--resume continues the same schedule.")
+@click.option("--quiet", is_flag=True, help="No progress bars (batch logs); the summary lines stay. TQDM_DISABLE=1 "
+                                            "does the same.")
 def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, device, seed, resume, ablation,
-              overrides, per_object, stop_at):
+              overrides, per_object, stop_at, quiet):
     """Train ReFlow6D on one or several objects of a BOP folder with refractive mattes."""
     options = {"--iterations": ("train.iterations", iterations), "--batch-size": ("train.batch_size", batch_size),
                "--device": ("train.device", device), "--seed": ("train.seed", seed)}
@@ -48,7 +50,7 @@ def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, dev
     if ablation:
         check(cfg, " ".join(f"--ablation {a}" for a in ablation))
     for obj_specs, run_dir in plan_runs(data_root, objs, out_dir, per_object):
-        res = train(data_root, obj_specs, cfg, run_dir, resume=resume, stop_at=stop_at)
+        res = train(data_root, obj_specs, cfg, run_dir, resume=resume, progress=not quiet, stop_at=stop_at)
         if int(os.environ.get("RANK", "0")) == 0:
             for line in run_summary(res, run_dir):
                 click.echo(line)
@@ -77,15 +79,18 @@ def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, dev
 @click.option("--box-seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of --box-noise: the same seed gives the same boxes (every SIGMA scales the same draws).")
 @click.option("--method", default="reflow6d", show_default=True, help="METHOD part of METHOD_DATASET-test.csv.")
-@click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
+@click.option("--device", default="auto", show_default=True,
+              help="Torch device for the network: auto (CUDA when present, else the CPU), cpu, cuda or cuda:N.")
 @click.option("--runtime", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
               help="The network in ONNX Runtime (onnx), PyTorch (torch) or auto, as `reflow6d predict --runtime`.")
 @click.option("--targets", "targets_filename", default="test_targets_bop19.json", show_default=True,
               help="Targets file in the dataset folder (used for split 'test').")
 @click.option("--no-vsd", is_flag=True, help="Skip VSD (no depth renders); AR_VSD and AR are then not reported.")
 @click.option("--overlays", "n_overlays", default=20, show_default=True, help="Number of overlay images to write.")
+@click.option("--quiet", is_flag=True, help="No progress bars (batch logs); the summary lines stay. TQDM_DISABLE=1 "
+                                            "does the same.")
 def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, method, device, runtime,
-                 targets_filename, no_vsd, n_overlays):
+                 targets_filename, no_vsd, n_overlays, quiet):
     """Run ReFlow6D on a split and score it with the BOP toolkit's metrics (AR, ADD(-S), keypoint MAE)."""
     noises = list(dict.fromkeys(float(x) for x in box_noise)) or [0.0]
     check_box_noise(detections, noises)
@@ -95,12 +100,14 @@ def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, 
         if detections or any(noises):
             raise InputError(data, "a pack holds the crops of the GT visible boxes: --detections and --box-noise "
                                    "need the dataset folder")
-        _, paths = evaluate_pack(data, list(checkpoint), out, method, device, not no_vsd, runtime=runtime)
+        _, paths = evaluate_pack(data, list(checkpoint), out, method, device, not no_vsd, progress=not quiet,
+                                 runtime=runtime)
         click.echo(paths["metrics_md"].read_text())
         click.echo(f"wrote {paths['metrics_json']}, {paths['metrics_md']}, {paths['csv']}")
         return
     kw = {"detections": detections, "method": method, "device": device, "runtime": runtime,
-          "targets_filename": targets_filename, "vsd": not no_vsd, "n_overlays": n_overlays, "box_seed": box_seed}
+          "targets_filename": targets_filename, "vsd": not no_vsd, "n_overlays": n_overlays, "box_seed": box_seed,
+          "progress": not quiet}
     if len(noises) == 1:
         _, paths = evaluate_checkpoint(data, split, list(checkpoint), out, box_noise=noises[0], **kw)
         click.echo(paths["metrics_md"].read_text())
@@ -137,13 +144,15 @@ def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, 
               help="Targets file in the dataset folder (used for split 'test').")
 @click.option("--rgb", "codec", type=click.Choice(RGB_CODECS), default="png", show_default=True,
               help="How crops' RGB is stored: png (exact), jpeg (quality 95, smaller, not exact).")
-def pack_cmd(dataset, out, objs, config_path, overrides, test_split, targets_filename, codec):
+@click.option("--quiet", is_flag=True, help="No progress bars (batch logs); the summary lines stay. TQDM_DISABLE=1 "
+                                            "does the same.")
+def pack_cmd(dataset, out, objs, config_path, overrides, test_split, targets_filename, codec, quiet):
     """Pack a dataset's training and test crops into one compressed file that `train --data FILE` and
     `evaluate --data FILE` read as they read the folder (docs/MODEL.md, the learner on a GPU)."""
     from .packer import write_pack
 
     cfg = load_config(config_path, overrides)
-    meta = write_pack(dataset, cfg, out, objs, test_split, codec, targets_filename)
+    meta = write_pack(dataset, cfg, out, objs, test_split, codec, targets_filename, progress=not quiet)
     mb = out.stat().st_size / 2 ** 20
     click.echo(f"wrote {out} ({mb:.1f} MiB): {meta['train']['n']} training windows of {meta['train']['split']}, "
                f"{meta['test']['n']} test crops of {meta['test']['split'] or 'no split'}, objects {meta['obj_ids']}, "
@@ -161,14 +170,16 @@ def pack_cmd(dataset, out, objs, config_path, overrides, test_split, targets_fil
                    f"image by at least {MIN_BOX_PX} px each way.")
 @click.option("--detections", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="BOP detections JSON of this image (bbox, category_id, score).")
-@click.option("--obj", type=int, default=None, help="Object id of --bbox, or a filter on --detections.")
+@click.option("--obj", default=None,
+              help="Object name (as the checkpoint stores it) or id of --bbox, or a filter on --detections.")
 @click.option("--models-info", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="The dataset's models_info.json: the checkpoint's objects are checked against it (ids and "
                    "models_info entries) and each object's 3D box is drawn. Without it nothing can be checked "
                    "(the image alone does not say which objects it shows) and the model axes are drawn.")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Output folder: poses.json and overlay.png.")
-@click.option("--device", default="cpu", show_default=True, help="Torch device for the network.")
+@click.option("--device", default="auto", show_default=True,
+              help="Torch device for the network: auto (CUDA when present, else the CPU), cpu, cuda or cuda:N.")
 @click.option("--runtime", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True,
               help="onnx: the network exported to ONNX (on first use, into CHECKPOINT.<hash>.onnx beside the "
                    "checkpoint) and run by ONNX Runtime, CPU only; torch: PyTorch eager; auto: onnx on the CPU, "
@@ -200,3 +211,17 @@ def configs_cmd():
     from matting_render.config_tree import stock_config_lines
 
     click.echo("\n".join(stock_config_lines("train")))
+
+
+@click.command("export")
+@click.argument("checkpoint", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="The weights-only file to write (.pt).")
+def export_cmd(checkpoint, out):
+    """Write a weights-only copy of a checkpoint (config, objects, weights; no optimiser, data stream or EMA)
+    that `evaluate` and `predict` read as they read the checkpoint; `train --resume` needs the full one."""
+    from .checkpoint import export_checkpoint
+
+    export_checkpoint(checkpoint, out)
+    mib = lambda p: p.stat().st_size / 2 ** 20  # noqa: E731
+    click.echo(f"wrote {out} ({mib(out):.1f} MiB; {checkpoint}: {mib(checkpoint):.1f} MiB)")

@@ -183,6 +183,15 @@ class OnnxNetwork:
         return out
 
 
+def resolve_device(device: str = "auto") -> str:
+    """--device: auto (CUDA when present, else the CPU), cpu, cuda or cuda:N, as `train` resolves it."""
+    import torch
+
+    if str(device) == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return str(device)
+
+
 class Predictor:
     """Holds one model; `predict` runs all boxes of an image as one batch."""
 
@@ -207,12 +216,13 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path, device: str = "cpu", runtime: str = "auto") -> Predictor:
-        """The checkpoint's network, run by `runtime` (RUNTIMES; onnx: exported once into onnx_cache_file)."""
+        """The checkpoint's network (a training checkpoint or its export) on `device` (resolve_device), run by
+        `runtime` (RUNTIMES; onnx: exported once into onnx_cache_file)."""
 
         from .config import config_from_checkpoint
         from .model import ReFlow6D
 
-        path = Path(path)
+        path, device = Path(path), resolve_device(device)
         if not path.is_file():
             raise InputError(path, "checkpoint not found")
         st = read_checkpoint(path, device)

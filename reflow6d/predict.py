@@ -52,6 +52,20 @@ def check_box(box, width: int, height: int, where) -> None:
                                 f"{inside[3]:g} px (at least {MIN_BOX_PX} px each way needed)")
 
 
+def resolve_obj(spec, obj_ids, names: dict) -> int | None:
+    """--obj (an id, 'obj_000003' or a name the checkpoint stores) -> one of the checkpoint's obj_ids; None: none
+    given."""
+    if spec is None:
+        return None
+    s = str(spec)
+    digits = s[4:] if s.startswith("obj_") else s
+    oid = int(digits) if digits.isdigit() else {v: k for k, v in names.items()}.get(s)
+    if oid not in obj_ids:
+        known = ", ".join(f"{o} ({names[o]})" if o in names else str(o) for o in obj_ids)
+        raise InputError("--obj", f"unknown object {s!r}: the checkpoint has {known}")
+    return int(oid)
+
+
 def _jobs(bbox, detections, obj, predictor_objs) -> list[tuple[int, list, float | None]]:
     if (bbox is None) == (detections is None):
         raise InputError("--bbox/--detections", "give exactly one of --bbox or --detections")
@@ -92,6 +106,7 @@ def predict_image(checkpoint, image, camera, bbox, detections, obj, models_info,
     predictor = Predictor.from_checkpoint(checkpoint, device=device, runtime=runtime)
     if models_info:
         predictor.check_objects(info, models_info)
+    obj = resolve_obj(obj, predictor.obj_ids, getattr(predictor, "objects", {}).get("obj_names", {}))
     jobs = _jobs(bbox, detections, obj, [int(o) for o in predictor.obj_ids])
     for _, box, _ in jobs:
         check_box(box, rgb.shape[1], rgb.shape[0], "--bbox" if bbox is not None else detections)

@@ -663,3 +663,124 @@ def test_one_checkpoint_per_object_evaluates_every_target(named, tmp_path):
     both = _save(tmp_path / "both.pt", (1, 2), root)
     with pytest.raises(InputError, match="object 1 is also in"):
         evaluate_checkpoint(root, "test", [one, both], tmp_path / "eval2", vsd=False, progress=False)
+
+
+# ------------------------------------------------------------------------------------------------- export
+def _trained_like(path, root):
+    """A checkpoint as `train` writes last.pt: the weights, their objects, the optimiser and schedule after a step."""
+    import torch
+
+    from reflow6d.checkpoint import checkpoint_objects, save_checkpoint
+    from reflow6d.model import ReFlow6D
+    from reflow6d.ranger import Ranger
+    from reflow6d.train import load_config
+
+    cfg = load_config("configs/train/reflow6d.yaml", SMALL)
+    model = ReFlow6D(cfg.model, cfg.data.input_res, n_objects=2)
+    optim = Ranger(model.parameters(), lr=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda it: 1.0)
+    for p in model.parameters():
+        p.grad = torch.full_like(p, 1e-3)
+    optim.step()
+    sched.step()
+    save_checkpoint(path, model, cfg, [1, 2], 1, optim, sched, checkpoint_objects(root, [1, 2]))
+    return path
+
+
+@pytest.mark.slow
+def test_export_is_weights_only_smaller_and_evaluates_and_predicts_the_same(named, tmp_path):
+    import torch
+
+    from reflow6d.cli import main
+
+    root = named[0]
+    full = _trained_like(tmp_path / "last.pt", root)
+    slim = tmp_path / "model.pt"
+    res = CliRunner().invoke(main, ["export", str(full), "--out", str(slim)])
+    assert res.exit_code == 0 and res.output.startswith(f"wrote {slim}"), res.output
+    st = torch.load(slim, weights_only=True)
+    assert st["weights_only"] and "optimizer" not in st and st["obj_names"] == {1: "box", 2: "cylinder"}
+    assert slim.stat().st_size < 0.5 * full.stat().st_size
+    outs = {}
+    for name, ckpt in (("full", full), ("slim", slim)):
+        res = CliRunner().invoke(main, ["evaluate", "--data", str(root), "--checkpoint", str(ckpt), "--out",
+                                        str(tmp_path / f"eval_{name}"), "--no-vsd", "--overlays", "0", "--quiet",
+                                        "--runtime", "torch"])
+        assert res.exit_code == 0, res.output
+        args = _predict_args(root, tmp_path, ckpt) + ["--runtime", "torch"]
+        args[args.index("--obj") + 1] = "cylinder"     # a name the checkpoint stores
+        args[args.index("--out") + 1] = str(tmp_path / f"pred_{name}")
+        res = CliRunner().invoke(main, args)
+        assert res.exit_code == 0, res.output
+        metrics = json.loads((tmp_path / f"eval_{name}" / "metrics.json").read_text())
+        outs[name] = ({k: v for k, v in metrics.items() if k != "checkpoint"},
+                      json.loads((tmp_path / f"pred_{name}" / "poses.json").read_text())["poses"])
+    assert outs["full"][1][0]["obj_id"] == 2
+    drop_time = lambda poses: [{k: v for k, v in p.items() if k != "time"} for p in poses]  # noqa: E731
+    assert outs["full"][0].keys() == outs["slim"][0].keys()
+    assert drop_time(outs["full"][1]) == drop_time(outs["slim"][1])
+    for key in ("AR_MSSD", "AR_MSPD", "n_estimates"):
+        assert outs["full"][0][key] == outs["slim"][0][key]
+
+
+def test_export_refuses_bad_input_and_resume_refuses_an_export(named, tmp_path):
+    from reflow6d.cli import main
+
+    res = CliRunner().invoke(main, ["export", str(tmp_path / "none.pt"), "--out", str(tmp_path / "x.pt")])
+    assert "checkpoint not found" in _one_error_line(res, str(tmp_path / "none.pt"))
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    res = CliRunner().invoke(main, ["export", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "x.pt")])
+    assert "cannot read checkpoint" in _one_error_line(res, str(tmp_path / "junk.pt"))
+    from bop_fixture import write_fixture
+
+    ds = write_fixture(tmp_path / "ds", n_images=2)
+    run = tmp_path / "run"
+    _trained_like(tmp_path / "full.pt", named[0])
+    assert CliRunner().invoke(main, ["export", str(tmp_path / "full.pt"), "--out", str(run / "last.pt")]).exit_code == 0
+    res = CliRunner().invoke(main, ["train", "--data", str(ds), "--out", str(run), "--resume", "--iterations", "1",
+                                    "--set", "data.input_res=64", "--set", "model.head_channels=32"])
+    assert "exported weights-only checkpoint" in _one_error_line(res, str(run / "last.pt"))
+
+
+# ------------------------------------------------------------------------------------------------- one convention
+def test_device_defaults_to_auto_and_resolves_to_the_cpu_here(monkeypatch):
+    import torch
+
+    from reflow6d.commands import evaluate_cmd, predict_cmd
+    from reflow6d.infer import resolve_device
+
+    for cmd in (evaluate_cmd, predict_cmd):
+        assert next(p for p in cmd.params if p.name == "device").default == "auto"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == "cpu" and resolve_device("cuda:1") == "cuda:1"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert resolve_device("auto") == "cuda"
+
+
+def test_predict_obj_takes_a_name_or_an_id_and_names_the_choices(named, tmp_path):
+    from reflow6d.cli import main
+    from reflow6d.predict import resolve_obj
+
+    names = {1: "box", 2: "cylinder"}
+    assert [resolve_obj(s, [1, 2], names) for s in ("box", "2", "obj_000001", None)] == [1, 2, 1, None]
+    res = CliRunner().invoke(main, _predict_args(named[0], tmp_path, named[1]) + ["--obj", "mug", "--runtime", "torch"])
+    assert "unknown object 'mug': the checkpoint has 1 (box), 2 (cylinder)" in _one_error_line(res, "--obj")
+
+
+@pytest.mark.slow
+def test_evaluate_quiet_and_tqdm_disable_leave_no_progress_redraws(named, tmp_path):
+    import os
+    import subprocess
+
+    from reflow6d.cli import main
+
+    base = ["evaluate", "--data", str(named[0]), "--checkpoint", str(named[1]), "--no-vsd", "--overlays", "0",
+            "--runtime", "torch"]
+    loud = CliRunner().invoke(main, base + ["--out", str(tmp_path / "a")])
+    assert loud.exit_code == 0 and "\r" in loud.output                    # the bars, without --quiet
+    quiet = CliRunner().invoke(main, base + ["--out", str(tmp_path / "b"), "--quiet"])
+    assert quiet.exit_code == 0 and "\r" not in quiet.output and "wrote " in quiet.output
+    # tqdm reads TQDM_DISABLE when it is imported: a fresh process
+    env = subprocess.run([sys.executable, "-m", "reflow6d.cli", *base, "--out", str(tmp_path / "c")], text=True,
+                         capture_output=True, env=dict(os.environ, TQDM_DISABLE="1"), timeout=300)
+    assert env.returncode == 0 and "\r" not in env.stdout + env.stderr and "wrote " in env.stdout, env.stderr

@@ -225,3 +225,16 @@ def test_gpu_learner_bench_smoke_run_without_the_rendering_stack(packed, tmp_pat
     assert all(v > 0 for v in [*res["it_per_s"].values(), *res["crop_ms"].values()])
     assert res["scores"]["none"]["AR"] is not None and res["input_res"] == 128
     assert "| train it/s float32 / bf16 |" in (tmp_path / "out" / "gpu_learner.md").read_text()
+
+
+def test_pack_command_quiet_leaves_no_progress_redraws(dataset, tmp_path):
+    from click.testing import CliRunner
+
+    from reflow6d.cli import main
+
+    base = ["pack", str(dataset), "--config", "configs/train/reflow6d.yaml", "--set", "data.input_res=64",
+            "--obj", "wedge_0"]
+    loud = CliRunner().invoke(main, base + ["--out", str(tmp_path / "a.npz")])
+    assert loud.exit_code == 0 and "\r" in loud.output, loud.output      # the bar, without --quiet
+    quiet = CliRunner().invoke(main, base + ["--out", str(tmp_path / "b.npz"), "--quiet"])
+    assert quiet.exit_code == 0 and "\r" not in quiet.output and quiet.output.startswith("wrote "), quiet.output

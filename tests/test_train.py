@@ -365,3 +365,18 @@ def test_resume_refuses_a_checkpoint_trained_with_another_config(tmp_path):
     assert "was trained with loss.no_composite=False, this config has loss.no_composite=True" in r.output
     r = CliRunner().invoke(main, args(2, "--resume", "--set", "train.log_every=1"))   # longer, logged more often
     assert r.exit_code == 0, r.output
+
+
+@pytest.mark.slow
+def test_train_quiet_leaves_no_progress_redraws_and_keeps_the_summary(tmp_path):
+    from bop_fixture import write_fixture
+
+    root = write_fixture(tmp_path / "ds", n_images=2)
+    args = ["train", "--data", str(root), "--config", CONFIG, "--iterations", "1", "--device", "cpu",
+            "--batch-size", "2", "--set", "data.input_res=64", "--set", "model.head_channels=32",
+            "--set", "data.n_model_points=100", "--obj", "wedge_0"]
+    loud = CliRunner().invoke(main, args + ["--out", str(tmp_path / "a")])
+    assert loud.exit_code == 0 and "\r" in loud.output, loud.output      # the bar, without --quiet
+    quiet = CliRunner().invoke(main, args + ["--out", str(tmp_path / "b"), "--quiet"])
+    assert quiet.exit_code == 0 and "\r" not in quiet.output, quiet.output
+    assert [ln.split(" ", 1)[0] for ln in quiet.output.splitlines()] == ["loss", "wrote"]
