@@ -13,11 +13,13 @@ import numpy as np
 
 from . import io
 from .errors import InputError
+from .maps import BY_NAME as MAPS_BY_NAME
+from .maps import RENDERED
 from .matte.files import Matte, read_matte_exrs
 
 DEPTH_SCALE = 0.1          # mm per depth PNG unit of the datasets this project writes (docs/FORMATS.md)
 SCENE_JSONS = ("scene_gt", "scene_gt_info", "scene_camera", "scene_rfa")
-MAP_DIRS = ("rgb", "depth", "mask", "mask_visib", "flow", "rho", "xyz")
+MAP_DIRS = tuple(m.name for m in RENDERED)   # the folders `render` writes (maps.MAPS)
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 SPLIT_ORDER = ("train_pbr", "train", "val", "test")   # known splits in data-flow order, others after
 
@@ -33,7 +35,7 @@ def instance_stem(im_id: int, gt_index: int) -> str:
 
 def map_path(scene_dir, kind: str, im_id: int, gt_index: int | None = None) -> Path:
     """File of one image (gt_index None: rgb/, depth/) or of one instance (mask/, flow/, ...) in a scene folder."""
-    ext = ".exr" if kind in ("flow", "rho", "xyz") else ".png"
+    ext = MAPS_BY_NAME[kind].suffix if kind in MAPS_BY_NAME else ".png"
     stem = f"{int(im_id):06d}" if gt_index is None else instance_stem(im_id, gt_index)
     return Path(scene_dir) / kind / f"{stem}{ext}"
 
@@ -326,8 +328,8 @@ class Instance:
         return scene_json_path(self.scene_dir, name)
 
     def path(self, kind: str) -> Path:
-        """This instance's file of `kind` (mask, mask_visib, flow, rho, xyz) or its image's (rgb, depth)."""
-        if kind in ("rgb", "depth"):
+        """This instance's file of `kind` (maps.MAPS: mask, flow, ...) or its image's (rgb, depth)."""
+        if kind in MAPS_BY_NAME and not MAPS_BY_NAME[kind].per_instance:
             return image_path(self.scene_dir, kind, self.im_id)
         return map_path(self.scene_dir, kind, self.im_id, self.gt_index)
 

@@ -11,7 +11,7 @@ import numpy as np
 from .config import RenderConfig, load_config
 from .crosscheck.compare import DEFAULT_THRESHOLDS, RHO_OUTLIER_Z, crosscheck_dataset, report_table
 from .crosscheck.mitsuba_setup import AUTO_VARIANTS
-from .dataset.annotate import REPORT, Options, annotate_dataset, options_with_overrides
+from .dataset.annotate import OUTPUTS, REPORT, Options, annotate_dataset, options_with_overrides
 from .dataset.annotate_records import summarize, summary_table
 from .dataset.writer import render_dataset
 from .matte.decode import DecodeOptions, decode_folder
@@ -156,7 +156,8 @@ def echo_result(dataset, split: str, res: dict) -> None:
         click.echo(f"repaired obj_id {oid}: closed {rep['open_edges']} open edges with {rep['faces_added']} faces "
                    "(rendered from a copy; the dataset's model is unchanged)")
     click.echo(summary_table(summarize(res["rows"])))
-    click.echo(f"annotated {n} instances in {res['seconds']:.1f} s{per}; wrote flow/, rho/, xyz/, mask_matte/ and "
+    wrote = ", ".join(f"{k}/" for k in OUTPUTS)
+    click.echo(f"annotated {n} instances in {res['seconds']:.1f} s{per}; wrote {wrote} and "
                f"scene_rfa.json in {Path(dataset) / split}/*/ and the report {res['report']}")
 
 

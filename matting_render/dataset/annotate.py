@@ -28,13 +28,14 @@ import numpy as np
 from .. import bop
 from ..config import RenderConfig, SceneConfig
 from ..errors import InputError
+from ..maps import ANNOTATED
 from ..matte.recipe import MatteRecipe
 from ..render.devices import choose_device
 from ..render.jobs import DEFAULT_WORKERS
 from .annotate_records import RECORDS, mask_agreement, read_record, rebuild
 from .models import check_watertight, closed_surface, open_edge_count
 
-OUTPUTS = ("flow", "rho", "xyz", "mask_matte")
+OUTPUTS = tuple(m.name for m in ANNOTATED)   # the maps annotate writes (maps.MAPS)
 MODEL_DIRS = ("models", "models_eval")     # looked up in this order when --models-dir is not given
 REPORT = "annotate_report.json"
 
@@ -382,14 +383,13 @@ class Annotator:
 
     def write_instance(self, inst: bop.Instance, k: int, raw: dict, frames: Path, screen: float, blender: str,
                        seconds: float) -> dict:
-        """xyz, mask_matte, flow and rho of one instance; its record entry (scene_rfa entry and report row)."""
-        from ..io import write_png, write_rgb_exr
-        from .instance_files import instance_passes, rfa_entry, to_model_xyz, write_instance_matte
+        """The maps annotate writes (maps.ANNOTATED: flow, rho, xyz, mask_matte) of one instance; its record entry
+        (scene_rfa entry and report row)."""
+        from .instance_files import Passes, rfa_entry, write_maps
 
-        mask, pos = instance_passes(raw, k)
-        write_rgb_exr(inst.path("xyz"), to_model_xyz(pos, inst.R, inst.t, mask))
-        matte, man = write_instance_matte(inst.path("flow"), inst.path("rho"), frames)
-        write_png(inst.path("mask_matte"), matte.mask.astype(np.uint8) * 255)
+        p = Passes(raw, k, inst.R, inst.t, frames)
+        write_maps(ANNOTATED, lambda m: inst.path(m.name), p)
+        matte, man = p.matte, p.manifest
         m = self.models[inst.obj_id]
         rfa = rfa_entry(inst.obj_id, screen, m.ior, man, matte, self.opts.recipe, blender,
                         crease_deg=self.opts.crease_deg, device=self.device)

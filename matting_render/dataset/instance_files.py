@@ -1,8 +1,9 @@
-"""The per-instance files of a rendered image (used by `render` and `annotate` alike): the instance's passes from
-Blender's raw.npz, its xyz map, its decoded matte's flow and rho EXRs, its scene_gt_info (bbox, pixel counts) and
-its scene_rfa entry."""
+"""The files of a rendered image (used by `render` and `annotate` alike): the writer of each map of maps.MAPS
+(RGB, depth, masks, xyz, the decoded matte's flow and rho, ...) from Blender's raw.npz and the matte frames, an
+instance's scene_gt_info (bbox, pixel counts) and its scene_rfa entry."""
 from __future__ import annotations
 
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -59,15 +60,78 @@ def instance_passes(raw: dict, k: int) -> tuple[np.ndarray, np.ndarray]:
             raw.get(f"amodal_position_{k}", raw["position"]))
 
 
-def write_instance_matte(flow_path, rho_path, frames: Path):
-    """Decode a calibration frame folder and write its flow and rho EXRs; returns (Matte, the folder's manifest)."""
-    from ..io import read_json
-    from ..matte.decode import decode_folder
-    from ..matte.files import write_matte_exrs
+class Passes:
+    """What the map writers read (maps.MAPS): one image's raw.npz from render_scene.py and, for instance k, its
+    pose and matte frame folder; the matte is decoded once, on first use."""
 
-    matte = decode_folder(frames)
-    write_matte_exrs(flow_path, rho_path, matte)
-    return matte, read_json(Path(frames) / "manifest.json")
+    def __init__(self, raw: dict, k: int | None = None, R=None, t=None, frames: Path | None = None):
+        self.raw, self.k, self.R, self.t, self.frames = raw, k, R, t, frames
+
+    @cached_property
+    def amodal(self) -> tuple[np.ndarray, np.ndarray]:
+        return instance_passes(self.raw, self.k)
+
+    @cached_property
+    def matte(self):
+        from ..matte.decode import decode_folder
+        return decode_folder(self.frames)
+
+    @property
+    def manifest(self) -> dict:
+        from ..io import read_json
+        return read_json(Path(self.frames) / "manifest.json")
+
+
+# The writers of maps.MAPS, writer(path, passes), each named in its row.
+def write_rgb(path, p: Passes) -> None:
+    from ..io import write_png
+    write_png(path, (np.clip(p.raw["rgb"], 0, 1) * 255 + 0.5).astype(np.uint8))
+
+
+def write_depth(path, p: Passes) -> None:
+    from ..bop import DEPTH_SCALE
+    from ..io import write_png
+    z = np.where(p.raw["index"] > 0, p.raw["position"][..., 2], 0.0)
+    write_png(path, np.clip(np.rint(z / DEPTH_SCALE), 0, 65535).astype(np.uint16))
+
+
+def write_mask(path, p: Passes) -> None:
+    _write_mask(path, p.amodal[0])
+
+
+def write_mask_visib(path, p: Passes) -> None:
+    _write_mask(path, p.raw["index"] == p.k + 1)
+
+
+def write_xyz(path, p: Passes) -> None:
+    from ..io import write_rgb_exr
+    mask, pos = p.amodal
+    write_rgb_exr(path, to_model_xyz(pos, p.R, p.t, mask))
+
+
+def write_flow(path, p: Passes) -> None:
+    from ..io import write_flow_exr
+    write_flow_exr(path, p.matte.flow, p.matte.valid)
+
+
+def write_rho(path, p: Passes) -> None:
+    from ..io import write_gray_exr
+    write_gray_exr(path, np.clip(p.matte.rho, 0.0, 1.0))
+
+
+def write_mask_matte(path, p: Passes) -> None:
+    _write_mask(path, p.matte.mask)
+
+
+def _write_mask(path, mask: np.ndarray) -> None:
+    from ..io import write_png
+    write_png(path, mask.astype(np.uint8) * 255)
+
+
+def write_maps(maps, path_of, p: Passes) -> None:
+    """Write each map of `maps` (maps.OutputMap rows) to path_of(row) with its writer."""
+    for m in maps:
+        globals()[m.writer](path_of(m), p)
 
 
 def rfa_entry(obj_id: int, screen_depth: float, ior: float, man: dict, matte, recipe, blender: str,

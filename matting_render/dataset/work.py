@@ -82,7 +82,7 @@ def clean_temp_files(out, splits) -> None:
     """Remove temporaries a killed run left (atomic writers' hidden names, the .work folder)."""
     for split in splits:
         d = scene_dir(out, split)
-        for sub in bop.MAP_DIRS + (".parts", ""):
+        for sub in bop.MAP_DIRS + (".parts", ""):   # the folders render writes (maps.RENDERED)
             folder = d / sub if sub else d
             if folder.is_dir():
                 for p in folder.glob(".*.*"):

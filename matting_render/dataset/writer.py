@@ -22,9 +22,10 @@ import numpy as np
 from .. import bop
 from ..config import DatasetConfig
 from ..errors import InputError
+from ..maps import RENDERED
 from ..render.devices import choose_device
 from ..render.jobs import DEFAULT_WORKERS
-from .instance_files import amodal_extent, gt_info, instance_passes, rfa_entry, to_model_xyz, write_instance_matte
+from .instance_files import Passes, amodal_extent, gt_info, rfa_entry, write_maps
 from .work import (
     SCENE_ID,
     Task,
@@ -136,18 +137,13 @@ class Renderer:
 
     def write_image(self, task: Task, s, work: Path, blender: str) -> dict:
         """RGB, depth and every instance's files of one rendered image; its record (written last) marks it done."""
-        from ..io import write_json, write_png
+        from ..io import write_json
 
         t0 = time.perf_counter()
         d = scene_dir(self.out, task.split)
         raw = dict(np.load(work / "raw.npz"))
-        idx, pos = raw["index"], raw["position"]
-        rgb = np.clip(raw["rgb"], 0, 1)
-        write_png(bop.map_path(d, "rgb", task.im_id), (rgb * 255 + 0.5).astype(np.uint8))
-        body = idx > 0
-        z = np.where(body, pos[..., 2], 0.0)
-        write_png(bop.map_path(d, "depth", task.im_id),
-                  np.clip(np.rint(z / bop.DEPTH_SCALE), 0, 65535).astype(np.uint16))
+        write_maps([m for m in RENDERED if not m.per_instance], lambda m: bop.map_path(d, m.name, task.im_id),
+                   Passes(raw))
         gt, info, rfa = [], [], []
         for k, inst in enumerate(s.instances):
             entries = self.write_instance(d, task.im_id, k, inst, raw, work / f"matte_{k}", s, blender)
@@ -163,17 +159,15 @@ class Renderer:
 
     def write_instance(self, d: Path, im_id: int, k: int, inst, raw: dict, frames: Path, s, blender: str):
         """Masks, xyz and the decoded matte of instance k; returns its scene_gt, scene_gt_info, scene_rfa entries."""
-        from ..io import write_png, write_rgb_exr
-
         cfg, K = self.cfg, self.cfg.camera.K
         idx = raw["index"]
-        mask, pos = instance_passes(raw, k)
-        visib = idx == k + 1
-        write_png(bop.map_path(d, "mask", im_id, k), mask.astype(np.uint8) * 255)
-        write_png(bop.map_path(d, "mask_visib", im_id, k), visib.astype(np.uint8) * 255)
-        write_rgb_exr(bop.map_path(d, "xyz", im_id, k), to_model_xyz(pos, inst.R, inst.t, mask))
+        p = Passes(raw, k, inst.R, inst.t, frames)
+        mask, visib = p.amodal[0], idx == k + 1
+        maps = [m for m in RENDERED if m.per_instance]
+        write_maps([m for m in maps if m.source != "matte"], lambda m: bop.map_path(d, m.name, im_id, k), p)
         t0 = time.perf_counter()
-        matte, man = write_instance_matte(bop.map_path(d, "flow", im_id, k), bop.map_path(d, "rho", im_id, k), frames)
+        write_maps([m for m in maps if m.source == "matte"], lambda m: bop.map_path(d, m.name, im_id, k), p)
+        matte, man = p.matte, p.manifest
         self.add_stage_s({"decode and matte files": time.perf_counter() - t0})
         m = self.models[inst.obj_id]
         gt = {"cam_R_m2c": [float(x) for x in np.ravel(inst.R)], "cam_t_m2c": [float(x) for x in inst.t],

@@ -1,5 +1,6 @@
-"""The matte and its files, one owner: `Matte` (what decode makes, what bop reads), a BOP instance's flow and rho
-EXRs, and the folder `decode-graycode` writes (formats: docs/FORMATS.md)."""
+"""The matte and its files, one owner: `Matte` (what decode makes, what bop reads), the reading of a BOP instance's
+flow and rho EXRs (their writers: dataset/instance_files.py, as maps.MAPS names them), and the folder
+`decode-graycode` writes (formats: docs/FORMATS.md)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -29,12 +30,6 @@ class Matte:
     def empty(cls, width: int, height: int) -> Matte:
         return cls(np.zeros((height, width, 2), np.float32), np.ones((height, width), bool),
                    np.ones((height, width), np.float32), np.zeros((height, width), bool))
-
-
-def write_matte_exrs(flow_path, rho_path, matte: Matte) -> None:
-    """A BOP instance's flow EXR (R dx, G dy, B valid) and rho EXR (Y, clipped to [0, 1])."""
-    write_flow_exr(flow_path, matte.flow, matte.valid)
-    write_gray_exr(rho_path, np.clip(matte.rho, 0.0, 1.0))
 
 
 def read_matte_exrs(flow_path, rho_path, mask: np.ndarray) -> Matte:

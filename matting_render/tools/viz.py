@@ -1,11 +1,13 @@
-"""Contact sheets of a rendered dataset: one row per instance (RGB crop, flow wheel, rho, masks, xyz)."""
+"""Contact sheets of a rendered dataset: one row per instance, a panel per map that has one in maps.MAPS (RGB crop,
+flow wheel, rho, masks, xyz)."""
 from __future__ import annotations
 
 import numpy as np
 
+from .. import maps
 from ..errors import InputError
 
-PANELS = ("rgb", "flow", "rho", "mask", "mask_visib", "xyz")
+PANELS = tuple(m.name for m in maps.PANELS)   # the columns: the maps with a panel, in the table's order
 
 
 def crop_box(info: dict, width: int, height: int, pad: float = 0.15) -> tuple[int, int, int, int]:
@@ -32,26 +34,60 @@ def _fit(img: np.ndarray, size: int) -> np.ndarray:
     return canvas
 
 
-def instance_panels(inst, model_info: dict, size: int = 128) -> list:
-    """The six panels (uint8 RGB, size x size) of one instance (bop.Instance)."""
-    from .. import bop
-    from ..io import read_image
+class _Sheet:
+    """What the panels of one instance share: the instance, its crop, its model's box, its matte (read once)."""
+
+    def __init__(self, inst, model_info: dict):
+        from .. import bop
+
+        self.inst, self.info = inst, model_info
+        self.rgb = bop.read_rgb(inst)
+        x0, y0, x1, y1 = crop_box(inst.info, inst.width, inst.height)
+        self.crop = (slice(y0, y1), slice(x0, x1))
+        self.matte = bop.read_matte(inst)
+
+
+def _rgb(sh: _Sheet, name: str) -> np.ndarray:
+    return sh.rgb[sh.crop]
+
+
+def _flow(sh: _Sheet, name: str) -> np.ndarray:
     from ..matte.flowviz import flow_to_color
 
-    rgb = bop.read_rgb(inst)
-    x0, y0, x1, y1 = crop_box(inst.info, inst.width, inst.height)
-    crop = (slice(y0, y1), slice(x0, x1))
-    m = bop.read_matte(inst)
-    mask = read_image(inst.path("mask"))
-    visib = read_image(inst.path("mask_visib"))
-    xyz = bop.read_xyz(inst)
-    lo = np.array([model_info["min_x"], model_info["min_y"], model_info["min_z"]])
-    ext = np.array([model_info["size_x"], model_info["size_y"], model_info["size_z"]])
-    xyz_img = np.where(m.mask[..., None], np.clip((xyz - lo) / ext, 0, 1), 1.0)
-    inside = m.mask[crop]
-    fl = flow_to_color(m.flow[crop], m.valid[crop] & inside | ~inside)   # outside the object: white (zero flow)
-    return [_fit(p, size) for p in (rgb[crop], fl, (np.clip(m.rho[crop], 0, 1) * 255).astype(np.uint8),
-                                    mask[crop], visib[crop], (xyz_img[crop] * 255 + 0.5).astype(np.uint8))]
+    m, inside = sh.matte, sh.matte.mask[sh.crop]
+    return flow_to_color(m.flow[sh.crop], m.valid[sh.crop] & inside | ~inside)   # outside: white (zero flow)
+
+
+def _gray(sh: _Sheet, name: str) -> np.ndarray:
+    from ..io import read_gray_exr
+
+    return (np.clip(read_gray_exr(sh.inst.path(name))[sh.crop], 0, 1) * 255).astype(np.uint8)
+
+
+def _mask(sh: _Sheet, name: str) -> np.ndarray:
+    from ..io import read_image
+
+    return read_image(sh.inst.path(name))[sh.crop]
+
+
+def _xyz(sh: _Sheet, name: str) -> np.ndarray:
+    from .. import bop
+
+    i = sh.info
+    lo = np.array([i["min_x"], i["min_y"], i["min_z"]])
+    ext = np.array([i["size_x"], i["size_y"], i["size_z"]])
+    img = np.where(sh.matte.mask[..., None], np.clip((bop.read_xyz(sh.inst) - lo) / ext, 0, 1), 1.0)
+    return (img[sh.crop] * 255 + 0.5).astype(np.uint8)
+
+
+# maps.OutputMap.panel -> its drawing (sheet, map name) -> uint8 crop
+PANEL_DRAW = {"rgb": _rgb, "flow": _flow, "gray": _gray, "mask": _mask, "xyz": _xyz}
+
+
+def instance_panels(inst, model_info: dict, size: int = 128) -> list:
+    """The panels (uint8 RGB, size x size) of one instance (bop.Instance), one per map of maps.PANELS."""
+    sh = _Sheet(inst, model_info)
+    return [_fit(PANEL_DRAW[m.panel](sh, m.name), size) for m in maps.PANELS]
 
 
 def contact_sheet(dataset, max_instances: int = 24, size: int = 128) -> np.ndarray:
