@@ -72,13 +72,15 @@ def parse_shard(value: str) -> tuple[int, int]:
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a config value, any depth (e.g. scene.distance_mm=[300,400], splits.test.views=20; "
                    "parsed as YAML, checked like the file's); repeatable.")
-def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, device, overrides):
+@click.option("--quiet", is_flag=True, help="No progress bars (batch logs); the summary lines stay. TQDM_DISABLE=1 "
+                                            "does the same.")
+def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, device, overrides, quiet):
     """Render a BOP dataset of glass objects: RGB, depth, masks, xyz and the refractive matte (flow, rho)."""
     cfg = load_config(config, models_dir=models_dir, overrides=overrides)
     if views is not None:
         cfg = cfg.with_views(views)
     res = render_dataset(cfg, out, workers=workers, shard=parse_shard(shard), resume=resume,
-                         chunk=chunk, device=device)
+                         chunk=chunk, device=device, progress=not quiet)
     n = res["rendered"]
     per = res["seconds"] / n if n else 0.0
     imgs = ", ".join(f"{k}: {v}" for k, v in res["images"].items())
@@ -128,9 +130,11 @@ def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, de
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Set a key annotate shares with a dataset config, checked as there (render.rho_samples=32, "
                    "render.ior=1.45, scene.screen_offset_mm=120, ...); applied after the options; repeatable.")
+@click.option("--quiet", is_flag=True, help="No progress bars (batch logs); the summary lines stay. TQDM_DISABLE=1 "
+                                            "does the same.")
 def annotate_cmd(dataset, split, models_dir, obj_ids, min_visib, screen_offset_mm, screen_depth_mm, ior,
                  rho_samples, rho_noise_threshold, rho_estimator, stack_frames, code_subpixel, code_margin,
-                 crease_deg, workers, shard, resume, chunk, repair, min_iou, report, device, overrides):
+                 crease_deg, workers, shard, resume, chunk, repair, min_iou, report, device, overrides, quiet):
     """Refractive mattes (flow, rho, xyz, mask_matte) for the GT poses of an existing BOP dataset."""
     if screen_offset_mm is not None and screen_depth_mm is not None:
         raise click.UsageError("give --screen-offset-mm or --screen-depth-mm, not both")
@@ -140,7 +144,7 @@ def annotate_cmd(dataset, split, models_dir, obj_ids, min_visib, screen_offset_m
                                                      code_subpixel, code_margin))
     opts = options_with_overrides(opts, overrides)
     res = annotate_dataset(dataset, split, opts, obj_ids, min_visib, workers, parse_shard(shard), resume, chunk,
-                           report, device=device)
+                           report, device=device, progress=not quiet)
     echo_result(dataset, split, res)
     low = [r for r in res["rows"] if min_iou is not None and r.get("iou") is not None and r["iou"] < min_iou]
     if low:
@@ -231,9 +235,11 @@ def decode_cmd(frames_dir, out, reference, min_contrast, min_signal):
               help="Where Mitsuba runs: cpu (llvm_ad_rgb or scalar_rgb), cuda or optix (cuda_ad_rgb, which traces "
                    "with OptiX), auto (the GPU when present).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the rho sampler.")
+@click.option("--quiet", is_flag=True, help="No progress bars (batch logs); the summary lines stay. TQDM_DISABLE=1 "
+                                            "does the same.")
 def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, min_mask_iou, max_rho_bias,
                    rho_mae_margin, rho_mae_tolerance, max_rho_outliers, max_rho_mae, dataset_rho_samples, scope,
-                   rho_spp, max_depth, tir, variant, device, seed):
+                   rho_spp, max_depth, tir, variant, device, seed, quiet):
     """Rebuild every instance of DATASET in Mitsuba 3 and compare its flow, mask and rho with the dataset's.
 
     Reads only the dataset (camera.json, models, scene_gt, scene_camera, scene_rfa, flow/rho/mask). Prints a
@@ -249,7 +255,7 @@ def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, m
                   "max_rho_mae": max_rho_mae}
     rep = crosscheck_dataset(dataset, heat_dir, split, views, thresholds, scope=scope, rho_spp=rho_spp,
                              max_depth=max_depth, tir=tir, variant=variant, seed=seed, rho_samples=dataset_rho_samples,
-                             device=device)
+                             device=device, progress=not quiet)
     click.echo(report_table(rep))
     io.write_json(report, rep)
     click.echo(f"crosscheck: wrote {report} and {len(rep['instances'])} heatmaps in {heat_dir}")
@@ -266,15 +272,14 @@ def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, m
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder for the composites.")
 def composite_cmd(dataset, background, out):
     """Composite every instance's matte over a new background (TOM-Net: C = (1-m)B + m rho B(p + flow))."""
-    from tqdm import tqdm
-
     from . import bop
     from .io import write_png
+    from .progress import bar
 
     insts = dataset_instances(dataset)
     B = load_background(background, insts[0].width, insts[0].height)
     out = Path(out)
-    for inst in tqdm(insts, desc="composite", unit="inst"):
+    for inst in bar(insts, desc="composite", unit="inst"):
         m = bop.read_matte(inst)
         C = composite(B, m.flow, m.rho, m.mask)
         write_png(out / f"{inst.name.replace('/', '_')}.png", (np.clip(C, 0, 1) * 255 + 0.5).astype(np.uint8))

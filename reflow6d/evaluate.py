@@ -23,7 +23,7 @@ from .scoring import ImageView, ScoringModel, evaluate_estimates, gt_valid, load
 def run_predictor(predictor, scenes, jobs: dict, progress=True) -> list[dict]:
     """Pose estimates for the boxes `jobs` ({(scene_id, im_id): [(obj_id, box, detection score or None)]}, as
     target_boxes gives them); an estimate's score is its detection's, else the predictor's."""
-    from .progress import bar
+    from matting_render.progress import bar
 
     estimates = []
     for (scene_id, im_id), im_jobs in bar(sorted(jobs.items()), progress, desc="predict", unit="img"):
@@ -160,9 +160,10 @@ def pack_jobs(pack, predictors) -> dict:
 
 def _run_on_windows(predictor, jobs: dict, images: dict, progress=True) -> list[dict]:
     """run_predictor on a pack's windows: each box cropped from its window (timed, as predict times its crops)."""
+    from matting_render.progress import bar
+
     from .data import crop_for_inference
     from .model import input_normalisation
-    from .progress import bar
 
     cfg = predictor.cfg.data
     norm = input_normalisation(predictor.cfg.model)

@@ -44,7 +44,7 @@ def _objects(ds, root, obj_ids, steps) -> tuple[dict, dict]:
 
 def _training_windows(ds, codec: str, progress: bool) -> dict:
     """The arrays of every training instance's window (records, RGB bytes, maps)."""
-    from .progress import bar
+    from matting_render.progress import bar
 
     cfg = ds.cfg
     rows, rgb, parts = [], [], {k: [] for k in ("bits", "flow", "rho", "xyz", "regions")}

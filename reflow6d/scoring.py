@@ -334,7 +334,7 @@ def score_estimates(head: dict, targets: list, view, models: dict, estimates: li
     """evaluate_estimates from what it read: `head` (dataset, split, targets, image_width of the result), the
     targets, `view(scene_id, im_id, im_targets, want_depth)` -> ImageView of a target image, and the ScoringModel of
     each target object (`models`). A dataset folder or a pack (reflow6d.pack) provides them."""
-    from .progress import bar
+    from matting_render.progress import bar
 
     by_key = _estimates_by_key(estimates)
     scores = _Scores({k: [] for k in KINDS}, [[] for _ in vsd_taus])

@@ -311,7 +311,7 @@ def _step(run: _Run, batch: dict, iteration: int = 0) -> tuple[dict, dict, dict]
 def _loop(run: _Run, start: int, end: int, log: CsvLog, progress: bool) -> dict:
     """Iterations start .. end (train.iterations, or an earlier stop) of the train.iterations schedule: log every
     log_every (rank 0), checkpoint every ckpt_every. Returns the last row logged ({} if none)."""
-    from .progress import bar as progress_bar
+    from matting_render.progress import bar as progress_bar
 
     tc, last, t0 = run.cfg.train, {}, time.time()
     total = end

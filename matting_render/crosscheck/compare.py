@@ -378,7 +378,7 @@ def crosscheck_dataset(dataset, heatmap_dir, split: str | None = None, views: in
     device: mitsuba_setup.select_variant (auto: cuda_ad_rgb on an NVIDIA GPU, else the CPU's). Heatmaps go to
     `heatmap_dir`; `log` gets the start line.
     """
-    from tqdm import tqdm
+    from ..progress import bar
 
     th = {k: (thresholds or {}).get(k, v) for k, v in DEFAULT_THRESHOLDS.items()}
     if rho_spp <= 0:
@@ -391,7 +391,7 @@ def crosscheck_dataset(dataset, heatmap_dir, split: str | None = None, views: in
         log(f"crosscheck: {len(scenes)} instances, Mitsuba variant {used}"
             + (f" (libLLVM {libllvm_in_use(used)})" if used.startswith("llvm") else ""))
     rows, pool = [], PooledCounts()
-    for scene in tqdm(scenes, desc="crosscheck", unit="inst", file=sys.stderr, disable=not progress):
+    for scene in bar(scenes, desc="crosscheck", unit="inst", file=sys.stderr, enabled=progress):
         row, maps, ds, mi = check_instance(scene, Path(heatmap_dir), th, scope, rho_spp=rho_spp,
                                            rho_samples=rho_samples, max_depth=max_depth, tir=tir, seed=seed,
                                            variant=used)

@@ -128,10 +128,10 @@ def run_chunks(work, chunks: list[list], workers: int, desc: str, unit: str, pro
                weight=len) -> float:
     """`work(chunk)` for every chunk on `workers` threads with a progress bar advanced by `weight(chunk)`; the
     first failure cancels what has not started and is raised. Returns the seconds taken."""
-    from tqdm import tqdm
+    from ..progress import bar as progress_bar
 
     t0 = time.perf_counter()
-    bar = tqdm(total=sum(weight(c) for c in chunks), desc=desc, unit=unit, disable=not progress)
+    bar = progress_bar(total=sum(weight(c) for c in chunks), desc=desc, unit=unit, enabled=progress)
     with cf.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         futs = {pool.submit(work, c): c for c in chunks}
         try:

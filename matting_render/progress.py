@@ -1,4 +1,4 @@
-"""Every progress bar of reflow6d: tqdm, shown unless the caller turns it off (--quiet) or TQDM_DISABLE=1 is set.
+"""Every progress bar of both packages: tqdm, shown unless the caller turns it off (--quiet) or TQDM_DISABLE=1 is set.
 tqdm reads TQDM_* variables only for arguments not passed, so an explicit disable=False would override it."""
 from __future__ import annotations
 
