@@ -2,6 +2,7 @@
 which import without click: a command only reads its arguments, calls its stage and prints where it wrote."""
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from .crosscheck.mitsuba_setup import AUTO_VARIANTS
 from .dataset.annotate import OUTPUTS, REPORT, Options, annotate_dataset, options_with_overrides
 from .dataset.annotate_records import summarize, summary_table
 from .dataset.writer import render_dataset
+from .errors import InputError
 from .matte.decode import DecodeOptions, decode_folder
 from .matte.files import write_matte
 from .matte.graycode import CodeSpace, write_pattern_set
@@ -41,13 +43,38 @@ def patterns_cmd(width, height, out, subpixel, margin, packed):
                f"{cs.cols}x{cs.rows} px) written to {out}")
 
 
-def parse_shard(value: str) -> tuple[int, int]:
+def parse_shard(value: str, env=None) -> tuple[int, int]:
+    """K/N, or auto: this SLURM array task's place in the array range (0-31, 1-32, 0-310:10) out of its count."""
+    if value == "auto":
+        return slurm_shard(os.environ if env is None else env)
     try:
         k, n = (int(x) for x in value.split("/"))
     except ValueError:
-        raise click.BadParameter("expected K/N, e.g. 0/4") from None
+        raise click.BadParameter("expected K/N (e.g. 0/4) or auto (a SLURM array task)") from None
     if not (n >= 1 and 0 <= k < n):
         raise click.BadParameter("need 0 <= K < N")
+    return k, n
+
+
+def slurm_shard(env) -> tuple[int, int]:
+    where = "--shard auto"
+    if not env.get("SLURM_ARRAY_TASK_ID"):
+        raise InputError(where, "not a SLURM array task (SLURM_ARRAY_TASK_ID unset): submit with sbatch --array, "
+                                "or give --shard K/N")
+    try:
+        task, lo = int(env["SLURM_ARRAY_TASK_ID"]), int(env.get("SLURM_ARRAY_TASK_MIN", 0))
+        step = int(env.get("SLURM_ARRAY_TASK_STEP") or 1)
+        if env.get("SLURM_ARRAY_TASK_COUNT"):
+            n = int(env["SLURM_ARRAY_TASK_COUNT"])
+        else:
+            n = (int(env["SLURM_ARRAY_TASK_MAX"]) - lo) // step + 1
+    except (KeyError, ValueError):
+        raise InputError(where, "SLURM_ARRAY_TASK_MIN and SLURM_ARRAY_TASK_MAX or _COUNT missing or not "
+                                "integers") from None
+    k, rem = divmod(task - lo, step)
+    if rem or not 0 <= k < n:
+        raise InputError(where, f"task {task} is not in the array range {lo}-...:{step} of {n} tasks: "
+                                "--array must be a range (MIN-MAX[:STEP])")
     return k, n
 
 
@@ -61,7 +88,8 @@ def parse_shard(value: str) -> tuple[int, int]:
               help="Blender processes run at once, each with every CPU thread: one renders while another's "
                    "views are written.")
 @click.option("--shard", default="0/1", show_default=True,
-              help="K/N: render every N-th image starting at K (0 <= K < N), for N jobs writing one dataset.")
+              help="K/N: render every N-th image starting at K (0 <= K < N), for N jobs writing one dataset; "
+                   "auto: this SLURM array task's share.")
 @click.option("--resume", is_flag=True, help="Keep finished images; render only the missing ones.")
 @click.option("--models-dir", type=click.Path(file_okay=False), default=None,
               help="Folder of CAD models (replaces the config's models_dir).")
@@ -119,7 +147,8 @@ def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, de
 @click.option("--workers", type=click.IntRange(min=1), default=DEFAULT_WORKERS, show_default=True,
               help="Blender processes run at once, each with every CPU thread: one renders while another's "
                    "views are written.")
-@click.option("--shard", default="0/1", show_default=True, help="K/N: annotate every N-th image starting at K.")
+@click.option("--shard", default="0/1", show_default=True,
+              help="K/N: annotate every N-th image starting at K; auto: this SLURM array task's share.")
 @click.option("--resume", is_flag=True, help="Keep finished instances; annotate only the missing ones.")
 @click.option("--chunk", type=click.IntRange(min=1), default=None, help="Images per Blender process.")
 @click.option("--repair", is_flag=True, help="Close small holes of open meshes (a repaired copy is rendered).")

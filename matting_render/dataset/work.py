@@ -7,12 +7,10 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import dataclasses
-import fcntl
 import json
 import math
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 
@@ -61,33 +59,50 @@ def read_records(out, split: str) -> dict[int, dict]:
     return recs
 
 
+# A temporary untouched this long belongs to a killed run; younger ones may be another shard's write in progress.
+STALE_TEMP_S = 3600.0
+LOCK_TIMEOUT_S = 600.0
+
+
 @contextlib.contextmanager
 def scene_json_lock(out):
-    """Exclusive flock on the dataset folder itself (no lock file left behind). Shards that finish together take
-    turns rebuilding the scene JSONs, so the last to write has read every record written before it; unlocked,
-    a stale read-then-write could land last."""
-    fd = os.open(out, os.O_RDONLY)
+    """Exclusive lock on `OUT/.lock` (filelock). Shards that finish together take turns rebuilding the scene
+    JSONs, so the last to write has read every record written before it. filelock's FileLock uses flock, which
+    NFS (v4, or v3 with lockd) and Lustre (mounted with -o flock) honour across nodes; where the file system
+    refuses flock (OSError), a SoftFileLock (O_EXCL create, atomic on NFS too) takes its place."""
+    import filelock
+
+    path = str(Path(out) / ".lock")
     try:
+        lock = filelock.FileLock(path, timeout=LOCK_TIMEOUT_S)
+        lock.acquire()
+    except filelock.Timeout:
+        raise InputError(path, f"another run held this lock for {LOCK_TIMEOUT_S:.0f} s") from None
+    except OSError:   # no flock on this file system
+        lock = filelock.SoftFileLock(path + ".soft", timeout=LOCK_TIMEOUT_S)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
-        except OSError as e:   # NFS / Lustre may refuse flock on a directory: rebuild unlocked
-            print(f"warning: {out}: cannot lock the folder ({e.strerror}); if shards finished together, "
-                  "rerun one with --resume to rebuild the scene JSONs", file=sys.stderr)
+            lock.acquire()
+        except filelock.Timeout:
+            raise InputError(path + ".soft", "held by another run (or left by a killed one: delete it)") from None
+    try:
         yield
     finally:
-        os.close(fd)   # releases the lock
+        lock.release()
 
 
-def clean_temp_files(out, splits) -> None:
-    """Remove temporaries a killed run left (atomic writers' hidden names, the .work folder)."""
+def clean_temp_files(out, splits, stale_s: float = STALE_TEMP_S) -> None:
+    """Remove temporaries a killed run left (atomic writers' hidden names) once untouched for `stale_s`: a
+    younger one may be another shard's file being written right now."""
+    now = time.time()
     for split in splits:
         d = scene_dir(out, split)
         for sub in bop.MAP_DIRS + (".parts", ""):   # the folders render writes (maps.RENDERED)
             folder = d / sub if sub else d
             if folder.is_dir():
                 for p in folder.glob(".*.*"):
-                    if p.is_file():
-                        p.unlink(missing_ok=True)
+                    with contextlib.suppress(FileNotFoundError):   # renamed or removed meanwhile
+                        if p.is_file() and now - p.stat().st_mtime > stale_s:
+                            p.unlink()
 
 
 def undo_failed_run(out: Path, tasks: list[Task], was: str) -> None:

@@ -26,11 +26,9 @@ MR=${VENV:+$VENV/bin/}matting-render
 CONFIG=$1 OUT=$2
 shift 2
 
-# This task's shard: its place in the array range (0-31, 1-32 and 0-310:10 all work), out of the task count.
-# Once `matting-render render --shard auto` exists (issue 28, it reads the same variables), use: SHARD=auto
-[ -n "${SLURM_ARRAY_TASK_ID:-}" ] || { echo "error: not an array task: sbatch --array=0-N $0 ..." >&2; exit 2; }
-SHARD=$(( (SLURM_ARRAY_TASK_ID - SLURM_ARRAY_TASK_MIN) / ${SLURM_ARRAY_TASK_STEP:-1} ))/$SLURM_ARRAY_TASK_COUNT
-[ "${SHARD%/*}" -lt "$SLURM_ARRAY_TASK_COUNT" ] || { echo "error: --array must be a range (MIN-MAX[:STEP])" >&2; exit 2; }
+# This task's shard: `render --shard auto` reads SLURM_ARRAY_TASK_ID/MIN/MAX/STEP/COUNT (0-31, 1-32 and
+# 0-310:10 all work; a list such as 1,5,9 is refused in one line).
+SHARD=auto
 
 echo "render $CONFIG -> $OUT: shard $SHARD on $(hostname)"
 # --resume: a requeued or rerun task keeps the images it finished
