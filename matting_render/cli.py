@@ -50,7 +50,10 @@ class LazyGroup(click.Group):
 
 
 def make_group(lazy: dict[str, str], help: str) -> click.Group:
-    return LazyGroup(lazy=lazy, help=help, context_settings={"help_option_names": ["-h", "--help"]})
+    from . import __version__
+
+    group = LazyGroup(lazy=lazy, help=help, context_settings={"help_option_names": ["-h", "--help"]})
+    return click.version_option(__version__, "--version", message="%(prog)s %(version)s")(group)
 
 
 main = make_group(

@@ -15,8 +15,10 @@ from .errors import InputError
 from .io import read_yaml
 
 # the stock configs, by kind: `--config NAME` (or an old `configs/NAME.yaml`) finds them when no such file exists
-STOCK = {"dataset": Path(__file__).resolve().parent.parent / "configs" / "datasets",
-         "train": Path(__file__).resolve().parent.parent / "configs" / "train"}
+# the checkout's configs/, else the copy an installed package carries (pyproject's package-dir)
+_HERE = Path(__file__).resolve().parent
+_CONFIGS = _HERE.parent / "configs" if (_HERE.parent / "configs" / "datasets").is_dir() else _HERE / "configs"
+STOCK = {"dataset": _CONFIGS / "datasets", "train": _CONFIGS / "train"}
 
 
 def resolve_config(value, kind: str) -> Path:
@@ -27,7 +29,9 @@ def resolve_config(value, kind: str) -> Path:
     if p.is_file():
         return p
     name = p.name if p.suffix in (".yaml", ".yml") else f"{p.name}.yaml"
-    if (len(p.parts) == 1 or p.parent.name == "configs") and (STOCK[kind] / name).is_file():
+    # a bare name, an old configs/NAME.yaml, or a checkout path configs/datasets|train/NAME.yaml run elsewhere
+    stock_path = p.parent.name == "configs" or (p.parent.parent.name == "configs" and p.parent.name == STOCK[kind].name)
+    if (len(p.parts) == 1 or stock_path) and (STOCK[kind] / name).is_file():
         return STOCK[kind] / name
     return p
 

@@ -35,7 +35,9 @@ REPO = Path(__file__).resolve().parents[2]
 # (Python, one core), the other chunk's Cycles renders use every core. Measured at TOD resolution on 2 cores:
 # 2.77 s a view against 3.20 s with one process (docs/RENDERING.md).
 DEFAULT_WORKERS = 2
-BLENDER_SCRIPTS = REPO / "blender_scripts"
+# the checkout's blender_scripts/, else the copy an installed package carries (pyproject's package-dir)
+BLENDER_SCRIPTS = next(p for p in (REPO / "blender_scripts", REPO / "matting_render" / "blender_scripts")
+                       if p.is_dir() or p.parent.name == "matting_render")
 
 
 @dataclass
