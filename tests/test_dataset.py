@@ -191,7 +191,7 @@ def test_killed_run_resumes_to_identical_dataset(dataset, tmp_path):
     files = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
     ref_files = sorted(p.relative_to(ref).as_posix() for p in ref.rglob("*") if p.is_file())
     assert files == ref_files
-    assert not [f for f in files if Path(f).name.startswith(".") and ".parts" not in f]
+    assert not [f for f in files if Path(f).name.startswith(".") and ".parts" not in f and f != ".lock"]
     assert not (out / ".work").exists()
     for f in files:
         if f.endswith(".exr"):
@@ -243,7 +243,7 @@ def test_scene_json_rebuild_waits_for_a_shard_holding_the_lock(tmp_path):
     assert not waiting.is_alive()
     assert set(json.loads((tmp_path / "test" / "000000" / "scene_gt.json").read_text())) == {"0", "1"}
     assert [t["im_id"] for t in json.loads((tmp_path / "test_targets_bop19.json").read_text())] == [0, 1]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["test", "test_targets_bop19.json"]   # no lock file
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "test", "test_targets_bop19.json"]   # filelock's
 
 
 @pytest.mark.parametrize("edit,needle", [

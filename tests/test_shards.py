@@ -1,5 +1,6 @@
 """Sharding for SLURM arrays (--shard auto), the merge lock, and the start-up clean-up that must leave other
 shards' writes in progress alone. No renders."""
+import fcntl
 import os
 import subprocess
 import sys
@@ -52,13 +53,26 @@ def test_clean_up_leaves_another_shards_write_in_progress(tmp_path):
     stale = folder / ".000000_000000.abc.png"
     stale.write_bytes(b"old")
     os.utime(stale, (time.time() - 2 * work.STALE_TEMP_S,) * 2)
-    with atomic_target(folder / "000001_000000.png") as tmp:
-        tmp.write_bytes(b"half")
-        work.clean_temp_files(tmp_path, ["train"])     # another shard starts now
-        with open(tmp, "ab") as f:
-            f.write(b" and the rest")
+    writer = os.open(tmp_path, os.O_RDONLY)   # the other shard's presence (what work.alone_in holds)
+    fcntl.flock(writer, fcntl.LOCK_SH)
+    try:
+        with atomic_target(folder / "000001_000000.png") as tmp:
+            tmp.write_bytes(b"half")
+            work.clean_temp_files(tmp_path, ["train"])     # another shard starts now
+            with open(tmp, "ab") as f:
+                f.write(b" and the rest")
+    finally:
+        os.close(writer)
     assert (folder / "000001_000000.png").read_bytes() == b"half and the rest"
     assert not stale.exists()
+
+
+def test_clean_up_alone_removes_a_killed_runs_temporaries(tmp_path):
+    folder = work.scene_dir(tmp_path, "train") / ".parts"
+    folder.mkdir(parents=True)
+    (folder / ".000003.x1.json").write_text("{")          # just written, then the run was killed
+    work.clean_temp_files(tmp_path, ["train"])
+    assert not list(folder.iterdir())
 
 
 def test_merge_lock_serialises(tmp_path):

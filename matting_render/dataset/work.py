@@ -7,6 +7,8 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import dataclasses
+import fcntl
+import itertools
 import json
 import math
 import os
@@ -17,6 +19,7 @@ from pathlib import Path
 from .. import bop
 from ..config import DatasetConfig
 from ..errors import InputError
+from ..render.jobs import set_worker
 
 SCENE_ID = 0           # every rendered split is one scene folder
 
@@ -90,10 +93,35 @@ def scene_json_lock(out):
         lock.release()
 
 
+# dataset folder -> an open descriptor holding a shared flock on it for this process's life (released on exit, a
+# kill included): a run that can take it exclusively knows no other run is writing there
+_PRESENCE: dict[str, int] = {}
+
+
+def alone_in(out) -> bool:
+    """Mark this process as a run writing into `out` (a shared flock on the folder, kept) and say whether it is
+    the only one. False where the file system refuses flock (NFS, Lustre): other runs may be writing."""
+    key = str(Path(out).resolve())
+    try:
+        fd = _PRESENCE.get(key)
+        if fd is None:
+            fd = _PRESENCE[key] = os.open(key, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            alone = True
+        except BlockingIOError:
+            alone = False
+        fcntl.flock(fd, fcntl.LOCK_SH)
+        return alone
+    except OSError:
+        return False
+
+
 def clean_temp_files(out, splits, stale_s: float = STALE_TEMP_S) -> None:
-    """Remove temporaries a killed run left (atomic writers' hidden names) once untouched for `stale_s`: a
-    younger one may be another shard's file being written right now."""
-    now = time.time()
+    """Remove temporaries a killed run left (atomic writers' hidden names): all of them when no other run writes
+    into `out` (alone_in), else only those untouched for `stale_s`: a younger one may be another shard's file
+    being written right now."""
+    cutoff = float("inf") if alone_in(out) else time.time() - stale_s
     for split in splits:
         d = scene_dir(out, split)
         for sub in bop.MAP_DIRS + (".parts", ""):   # the folders render writes (maps.RENDERED)
@@ -101,7 +129,7 @@ def clean_temp_files(out, splits, stale_s: float = STALE_TEMP_S) -> None:
             if folder.is_dir():
                 for p in folder.glob(".*.*"):
                     with contextlib.suppress(FileNotFoundError):   # renamed or removed meanwhile
-                        if p.is_file() and now - p.stat().st_mtime > stale_s:
+                        if p.is_file() and p.stat().st_mtime < cutoff:
                             p.unlink()
 
 
@@ -147,7 +175,8 @@ def run_chunks(work, chunks: list[list], workers: int, desc: str, unit: str, pro
 
     t0 = time.perf_counter()
     bar = progress_bar(total=sum(weight(c) for c in chunks), desc=desc, unit=unit, enabled=progress)
-    with cf.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+    slots = itertools.count()   # each thread's worker slot: its GPU on a node with several (jobs.worker_gpu)
+    with cf.ThreadPoolExecutor(max_workers=max(1, workers), initializer=lambda: set_worker(next(slots))) as pool:
         futs = {pool.submit(work, c): c for c in chunks}
         try:
             for f in cf.as_completed(futs):

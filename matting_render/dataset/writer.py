@@ -127,7 +127,7 @@ class Renderer:
         self.add_stage_s(*({f"image {k}": v for k, v in d.items()} for d in per_image))
         self.add_stage_s(*({f"matte {k}": v for k, v in d.items()} for d in per_view))
         blender = res.get("blender", "")
-        return [self.write_image(t, scenes[t], work[t], blender) for t in tasks]
+        return [self.write_image(t, scenes[t], work[t], blender, res.get("gpu")) for t in tasks]
 
     def add_stage_s(self, *timings: dict) -> None:
         with self._stage_lock:
@@ -135,7 +135,7 @@ class Renderer:
                 for k, v in d.items():
                     self.stage_s[k] = self.stage_s.get(k, 0.0) + float(v)
 
-    def write_image(self, task: Task, s, work: Path, blender: str) -> dict:
+    def write_image(self, task: Task, s, work: Path, blender: str, gpu: str | None = None) -> dict:
         """RGB, depth and every instance's files of one rendered image; its record (written last) marks it done."""
         from ..io import write_json
 
@@ -152,6 +152,8 @@ class Renderer:
         cam = self.cfg.camera
         record = {"im_id": task.im_id, "scene_gt": gt, "scene_gt_info": info, "scene_rfa": rfa,
                   "scene_camera": {"cam_K": [float(x) for x in np.ravel(cam.K)], "depth_scale": bop.DEPTH_SCALE}}
+        if gpu is not None:   # several GPUs: the one this image's Blender process had (jobs.worker_gpu)
+            record["gpu"] = gpu
         write_json(part_path(self.out, task), record, indent=None)  # last: marks the image done
         shutil.rmtree(work, ignore_errors=True)
         self.add_stage_s({"BOP files": time.perf_counter() - t0})   # includes the decode, subtracted in stage_breakdown

@@ -79,14 +79,29 @@ def available_devices() -> tuple[dict[str, list[str]], str]:
                                       or "no CUDA or OptiX device")
 
 
+def gpu_ids(device: str, available: dict[str, list[str]], env) -> list[str]:
+    """The node's GPUs as CUDA_VISIBLE_DEVICES names them: the parent's own list where set (SLURM sets it per
+    job), else 0 .. n-1 for the n GPUs Cycles lists. [] on the CPU."""
+    if device == "cpu":
+        return []
+    visible = env.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        return [v.strip() for v in visible.split(",") if v.strip()]
+    return [str(i) for i in range(len(available.get(device, [])))]
+
+
 def choose_device(requested: str = "auto") -> str:
     """Resolve `requested` and say the choice, one line on stdout (`device: cpu (auto: ...)`; stdout as the
     commands' other notes: a refusal stays the one line on stderr)."""
+    from .jobs import share_gpus
+
     if requested == "cpu":
         print("device: cpu (--device cpu)", flush=True)
+        share_gpus([])
         return "cpu"
     available, how = available_devices()
     device = resolve_device(requested, available, how)
+    share_gpus(gpu_ids(device, available, os.environ))   # several GPUs: one per Blender worker
     if device == "cpu":
         why = f"auto: {how}"
     else:

@@ -20,6 +20,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import types
 import typing
 from dataclasses import dataclass, field
@@ -144,6 +145,28 @@ def _field_value(tp, value, where: str):
     return value
 
 
+# Several GPUs: the ids the Blender workers share out (devices.choose_device sets them) and each worker thread's
+# slot (work.run_chunks sets it); a worker's process gets GPU slot % len as its CUDA_VISIBLE_DEVICES.
+_GPUS: list[str] = []
+_WORKER = threading.local()
+
+
+def share_gpus(ids: list[str]) -> None:
+    global _GPUS
+    _GPUS = list(ids)
+
+
+def set_worker(slot: int) -> None:
+    _WORKER.index = slot
+
+
+def worker_gpu(device: str) -> str | None:
+    """This worker's GPU, round robin by slot; None on the CPU or one GPU (the process sees what we see)."""
+    if device == "cpu" or len(_GPUS) < 2:
+        return None
+    return _GPUS[getattr(_WORKER, "index", 0) % len(_GPUS)]
+
+
 @contextlib.contextmanager
 def _job_folder(work_dir):
     if work_dir is None:
@@ -169,6 +192,9 @@ def run_blender_script(script: str, job: dict, threads: int = 0, quiet: bool = T
         blender_tmp.mkdir(exist_ok=True)
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
                    TMPDIR=str(blender_tmp), TEMP=str(blender_tmp), TMP=str(blender_tmp))
+        gpu = worker_gpu(device)
+        if gpu is not None:   # several GPUs: this worker's own (worker_gpu)
+            env["CUDA_VISIBLE_DEVICES"] = gpu
         try:
             proc = subprocess.run(
                 [sys.executable, str(BLENDER_SCRIPTS / script), str(job_path)],
@@ -189,6 +215,8 @@ def run_blender_script(script: str, job: dict, threads: int = 0, quiet: bool = T
                 raise InputError(folder, f"no space left on the device ({free // 1024} KiB free; Blender "
                                          f"stopped with: {why})")
             raise InputError(BLENDER_SCRIPTS / script, f"Blender failed (exit {proc.returncode}): {why}")
+        if gpu is not None:
+            result["gpu"] = gpu
         return result
 
 
