@@ -75,6 +75,7 @@ def slurm_shard(env) -> tuple[int, int]:
     if rem or not 0 <= k < n:
         raise InputError(where, f"task {task} is not in the array range {lo}-...:{step} of {n} tasks: "
                                 "--array must be a range (MIN-MAX[:STEP])")
+    click.echo(f"shard {k}/{n} (SLURM array task {task})")   # the job log says which share it rendered
     return k, n
 
 
