@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from . import io
+from .bop_checks import check_K, check_R, check_t
 from .errors import InputError
 from .maps import BY_NAME as MAPS_BY_NAME
 from .maps import RENDERED
@@ -251,8 +252,8 @@ class Scene:
 
     def K(self, im_id: int) -> np.ndarray:
         cam = require(self.camera, im_id, self.dir / "scene_camera.json")
-        return np.asarray(require(cam, "cam_K", self.dir / "scene_camera.json", f"image {im_id}"),
-                          np.float64).reshape(3, 3)
+        path = self.dir / "scene_camera.json"
+        return check_K(require(cam, "cam_K", path, f"image {im_id}"), path, f"image {im_id}")
 
 
 def splits(root) -> list[str]:
@@ -376,8 +377,8 @@ def scene_instances(root, scene: Scene, obj_ids=None, images: int | None = None)
                 raise InputError(rfa_path, f"{where}: obj_id {rfa.get('obj_id')} but scene_gt.json says {obj_id}")
             out.append(Instance(
                 scene.split, scene.scene_id, im_id, k, obj_id, K,
-                np.asarray(require(g, "cam_R_m2c", gt_path, where), np.float64).reshape(3, 3),
-                np.asarray(require(g, "cam_t_m2c", gt_path, where), np.float64).reshape(3),
+                check_R(require(g, "cam_R_m2c", gt_path, where), gt_path, where),
+                check_t(require(g, "cam_t_m2c", gt_path, where), gt_path, where),
                 width, height, scene.dir, infos[k] if k < len(infos) else {}, rfa, scale))
     return out
 
@@ -412,9 +413,14 @@ def read_mask(path) -> np.ndarray:
     return io.to_unit_float(img) > 0.5
 
 
+def read_instance_mask(inst: Instance, kind: str = "mask") -> np.ndarray:
+    """The instance's mask/ (or mask_visib/) as bool, of the image's size."""
+    return _checked(inst, inst.path(kind), read_mask(inst.path(kind)))
+
+
 def read_rgb(inst: Instance) -> np.ndarray:
     """The instance's image as HxWx3 (grey images repeated), dtype as stored."""
-    img = io.read_image(inst.path("rgb"))
+    img = _checked(inst, inst.path("rgb"), io.read_image(inst.path("rgb")))
     return np.repeat(img[..., None], 3, -1) if img.ndim == 2 else img[..., :3]
 
 

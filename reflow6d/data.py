@@ -396,7 +396,7 @@ class BOPMatteDataset(CropDataset):
             return self._cache[i]
         ins = self.instances[i]
         matte = bop.read_matte(ins)   # the amodal mask is not used: the network learns the visible one
-        fr = {"rgb": io.to_unit_float(bop.read_rgb(ins)), "mask": bop.read_mask(ins.path("mask_visib")),
+        fr = {"rgb": io.to_unit_float(bop.read_rgb(ins)), "mask": bop.read_instance_mask(ins, "mask_visib"),
               "flow": matte.flow, "valid": matte.valid, "rho": matte.rho, "xyz": bop.read_xyz(ins)}
         if fr["rgb"].shape[:2] != fr["mask"].shape:
             raise InputError(ins.path("rgb"), f"size differs from {ins.path('mask_visib')}")

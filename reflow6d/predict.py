@@ -2,11 +2,13 @@
 as a JSON file and an overlay PNG."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 
 from matting_render import bop
+from matting_render.bop_checks import check_K
 from matting_render.errors import InputError
 from matting_render.io import read_image, read_json, write_json, write_png
 
@@ -19,12 +21,9 @@ def read_camera(path) -> np.ndarray:
     """K (3x3) from a BOP camera.json (fx, fy, cx, cy) or a {"cam_K": [9 floats]} file."""
     cam = read_json(path)
     if isinstance(cam, dict) and "cam_K" in cam:
-        K = np.asarray(cam["cam_K"], np.float64)
-        if K.size != 9:
-            raise InputError(path, "cam_K must hold 9 numbers (row-major 3x3)")
-        return K.reshape(3, 3)
+        return check_K(cam["cam_K"], path)   # finite, fx, fy > 0: a singular K is one line
     if isinstance(cam, dict) and {"fx", "fy", "cx", "cy"} <= set(cam):
-        return np.array([[cam["fx"], 0.0, cam["cx"]], [0.0, cam["fy"], cam["cy"]], [0.0, 0.0, 1.0]], np.float64)
+        return check_K([cam["fx"], 0.0, cam["cx"], 0.0, cam["fy"], cam["cy"], 0.0, 0.0, 1.0], path)
     raise InputError(path, "expected a BOP camera.json (fx, fy, cx, cy) or {\"cam_K\": [9 numbers]}")
 
 
@@ -33,7 +32,7 @@ def parse_bbox(text: str) -> list[float]:
         box = [float(x) for x in text.split(",")]
     except ValueError:
         box = []
-    if len(box) != 4 or box[2] <= 0 or box[3] <= 0:
+    if len(box) != 4 or not all(map(math.isfinite, box)) or box[2] <= 0 or box[3] <= 0:
         raise InputError("--bbox", f"expected x,y,w,h with w, h > 0, got {text!r}")
     return box
 

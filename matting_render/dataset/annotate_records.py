@@ -29,13 +29,11 @@ def read_record(path: Path) -> dict | None:
 
 
 def mask_agreement(inst: bop.Instance, silhouette: np.ndarray) -> dict:
-    """IoU of the matte's silhouette with the dataset's amodal mask/ (None without one, or of another size)."""
+    """IoU of the matte's silhouette with the dataset's amodal mask/ (None without one)."""
     p = inst.path("mask")
     if not p.is_file():
         return {"mask_px": None, "iou": None}
-    mask = bop.read_mask(p)
-    if mask.shape != silhouette.shape:
-        return {"mask_px": None, "iou": None, "note": f"{p.name}: size {mask.shape[1]}x{mask.shape[0]} differs"}
+    mask = bop.read_instance_mask(inst)   # of the image's size, or one InputError
     union = int((mask | silhouette).sum())
     return {"mask_px": int(mask.sum()), "iou": float((mask & silhouette).sum() / union) if union else None}
 
