@@ -3,6 +3,7 @@ listed. Heavy imports (bpy, mitsuba) stay inside the stage functions, so `--help
 from __future__ import annotations
 
 import importlib
+import math
 import sys
 
 import click
@@ -21,6 +22,19 @@ COMMANDS = {
     "viz": "matting_render.commands:viz_cmd",
     "configs": "matting_render.commands:configs_cmd",
 }
+
+
+class Finite(click.FloatRange):
+    """A float option that refuses nan and inf, which pass every range check (NaN compares false). Every float
+    option of both packages uses it (tests/test_reliability.py checks)."""
+
+    name = "float"
+
+    def convert(self, value, param, ctx):
+        v = super().convert(value, param, ctx)
+        if not math.isfinite(v):
+            self.fail(f"expected a finite number, got {value!r}", param, ctx)
+        return v
 
 
 class LazyGroup(click.Group):
@@ -42,6 +56,12 @@ class LazyGroup(click.Group):
             return super().invoke(ctx)
         except InputError as e:
             click.echo(f"error: {e}", err=True)
+            sys.exit(2)
+        except click.UsageError as e:   # a bad option value is one line too, naming the option
+            param = getattr(e, "param", None)
+            where = (param.opts[0] if getattr(param, "opts", None) else getattr(param, "name", None)) or "usage"
+            text = e.message if param and not isinstance(e, click.MissingParameter) else e.format_message()
+            click.echo(f"error: {where}: {text}", err=True)
             sys.exit(2)
         except OSError as e:   # read-only folder, full disk, ...: the file and the system's reason, one line
             where = e.filename or "?"

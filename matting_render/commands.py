@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from .cli import Finite
 from .config import RenderConfig, load_config
 from .crosscheck.compare import DEFAULT_THRESHOLDS, RHO_OUTLIER_Z, crosscheck_dataset, report_table
 from .crosscheck.mitsuba_setup import AUTO_VARIANTS
@@ -123,17 +124,17 @@ def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, de
 @click.option("--models-dir", type=click.Path(file_okay=False), default=None,
               help="Folder of obj_XXXXXX.ply models in mm [default: DATASET/models, else DATASET/models_eval].")
 @click.option("--obj", "obj_ids", type=int, multiple=True, help="Only instances of this obj_id (repeatable).")
-@click.option("--min-visib", type=click.FloatRange(0.0, 1.0), default=None,
+@click.option("--min-visib", type=Finite(0.0, 1.0), default=None,
               help="Only instances with scene_gt_info visib_fract >= this [default: all].")
-@click.option("--screen-offset-mm", type=click.FloatRange(min=0.0, min_open=True), default=None,
+@click.option("--screen-offset-mm", type=Finite(min=0.0, min_open=True), default=None,
               help=f"Screen this far behind the object's bounding sphere [default: {Options.screen_offset_mm:g}].")
-@click.option("--screen-depth-mm", type=click.FloatRange(min=0.0, min_open=True), default=None,
+@click.option("--screen-depth-mm", type=Finite(min=0.0, min_open=True), default=None,
               help="Fixed screen depth (camera z, mm) instead; must be behind every object.")
-@click.option("--ior", type=click.FloatRange(min=1.0), default=None,
+@click.option("--ior", type=Finite(min=1.0), default=None,
               help=f"Index of refraction [default: models/objects.yaml's, else {RenderConfig.ior:g}].")
 @click.option("--rho-samples", type=click.IntRange(min=1), default=MatteRecipe.rho_samples, show_default=True,
               help="Cycles samples per pixel of rho.")
-@click.option("--rho-noise-threshold", type=click.FloatRange(0.0, 1.0), default=MatteRecipe.rho_noise_threshold,
+@click.option("--rho-noise-threshold", type=Finite(0.0, 1.0), default=MatteRecipe.rho_noise_threshold,
               show_default=True, help="Cycles adaptive sampling of rho (0: --rho-samples in every pixel).")
 @click.option("--rho-estimator", type=click.Choice(RHO_ESTIMATORS), default=MatteRecipe.rho_estimator,
               show_default=True, help="split: exact principal path + sampled reflections; glass: all sampled.")
@@ -143,7 +144,7 @@ def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, de
               help="Code-space texels per pixel.")
 @click.option("--code-margin", type=click.IntRange(min=0), default=MatteRecipe.code_margin, show_default=True,
               help="Pixels the Gray-code screen reaches beyond each image border.")
-@click.option("--crease-deg", type=click.FloatRange(0.0, 180.0), default=Options.crease_deg, show_default=True,
+@click.option("--crease-deg", type=Finite(0.0, 180.0), default=Options.crease_deg, show_default=True,
               help="Shading normals: edges bent more than this are sharp (180: keep every file normal).")
 @click.option("--workers", type=click.IntRange(min=1), default=DEFAULT_WORKERS, show_default=True,
               help="Blender processes run at once, each with every CPU thread: one renders while another's "
@@ -153,7 +154,7 @@ def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, de
 @click.option("--resume", is_flag=True, help="Keep finished instances; annotate only the missing ones.")
 @click.option("--chunk", type=click.IntRange(min=1), default=None, help="Images per Blender process.")
 @click.option("--repair", is_flag=True, help="Close small holes of open meshes (a repaired copy is rendered).")
-@click.option("--min-iou", type=click.FloatRange(0.0, 1.0), default=None,
+@click.option("--min-iou", type=Finite(0.0, 1.0), default=None,
               help="Exit 1 when an instance's silhouette IoU with mask/ is below this (after writing everything).")
 @click.option("--report", type=click.Path(dir_okay=False), default=None, help=f"[default: DATASET/{REPORT}]")
 @click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True, help=DEVICE_HELP)
@@ -202,19 +203,22 @@ def echo_result(dataset, split: str, res: dict) -> None:
 @click.option("--reference", type=click.Path(file_okay=False), default=None,
               help="Photos: the same patterns captured without the object (same camera and monitor, undistorted). "
                    "Maps screen texels to image pixels, gives the mask and rho (white over the reference's white).")
-@click.option("--min-contrast", type=float, default=DecodeOptions.min_contrast, show_default=True,
+@click.option("--min-contrast", type=Finite(), default=DecodeOptions.min_contrast, show_default=True,
               help="A bit is trusted when |P - inverse| >= this fraction of (white - black).")
-@click.option("--min-signal", type=float, default=DecodeOptions.min_signal, show_default=True,
+@click.option("--min-signal", type=Finite(), default=DecodeOptions.min_signal, show_default=True,
               help="Pixels whose white - black is below this (unit scale) see no screen: invalid.")
 def decode_cmd(frames_dir, out, reference, min_contrast, min_signal):
     """Decode a Gray-code frame folder (manifest.json + EXR/PNG/JPG frames) into flow.exr, rho.exr, mask.exr."""
     import time
 
+    from . import io
+
     t0 = time.perf_counter()
     matte = decode_folder(frames_dir, DecodeOptions(min_contrast, min_signal), reference=reference)
     dt = time.perf_counter() - t0
     out = Path(out) if out else Path(frames_dir) / "decoded"
-    write_matte(out, matte)
+    with io.all_or_nothing(out):   # a write that fails halfway leaves none of the files
+        write_matte(out, matte)
     m = matte.mask
     ref = ""
     if matte.screen is not None:
@@ -231,22 +235,22 @@ def decode_cmd(frames_dir, out, reference, min_contrast, min_signal):
 @click.option("--report", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="JSON report path [default: DATASET/crosscheck.json]; heatmaps go beside it in "
                    "<report stem>_heatmaps/.")
-@click.option("--max-median-epe", type=float, default=DEFAULT_THRESHOLDS["max_median_epe"], show_default=True,
+@click.option("--max-median-epe", type=Finite(), default=DEFAULT_THRESHOLDS["max_median_epe"], show_default=True,
               help="Fail when an instance's (or the pooled) median flow EPE in px is above this.")
-@click.option("--max-p95-epe", type=float, default=DEFAULT_THRESHOLDS["max_p95_epe"], show_default=True,
+@click.option("--max-p95-epe", type=Finite(), default=DEFAULT_THRESHOLDS["max_p95_epe"], show_default=True,
               help="Fail when the 95th percentile flow EPE in px is above this.")
-@click.option("--min-mask-iou", type=float, default=DEFAULT_THRESHOLDS["min_mask_iou"], show_default=True,
+@click.option("--min-mask-iou", type=Finite(), default=DEFAULT_THRESHOLDS["min_mask_iou"], show_default=True,
               help="Fail when the mask IoU is below this.")
-@click.option("--max-rho-bias", type=float, default=DEFAULT_THRESHOLDS["max_rho_bias"], show_default=True,
+@click.option("--max-rho-bias", type=Finite(), default=DEFAULT_THRESHOLDS["max_rho_bias"], show_default=True,
               help="Fail when |mean(rho_dataset - rho_mitsuba)| is above this (+ 3x its own sample noise).")
-@click.option("--rho-mae-margin", type=float, default=DEFAULT_THRESHOLDS["rho_mae_margin"], show_default=True,
+@click.option("--rho-mae-margin", type=Finite(), default=DEFAULT_THRESHOLDS["rho_mae_margin"], show_default=True,
               help="Fail when the rho MAE (inliers) is above the MAE of sample noise alone x (1 + this) + "
                    "--rho-mae-tolerance.")
-@click.option("--rho-mae-tolerance", type=float, default=DEFAULT_THRESHOLDS["rho_mae_tolerance"],
+@click.option("--rho-mae-tolerance", type=Finite(), default=DEFAULT_THRESHOLDS["rho_mae_tolerance"],
               show_default=True, help="Absolute slack of the rho MAE check.")
-@click.option("--max-rho-outliers", type=float, default=DEFAULT_THRESHOLDS["max_rho_outliers"], show_default=True,
+@click.option("--max-rho-outliers", type=Finite(), default=DEFAULT_THRESHOLDS["max_rho_outliers"], show_default=True,
               help=f"Fail when more than this fraction of the pixels differ by over {RHO_OUTLIER_Z:g} sigma of noise.")
-@click.option("--max-rho-mae", type=float, default=None,
+@click.option("--max-rho-mae", type=Finite(), default=None,
               help="Optional absolute cap on the rho MAE over all pixels (sample noise included) [default: off].")
 @click.option("--dataset-rho-samples", type=click.IntRange(min=1), default=None,
               help="Samples per pixel of the dataset's rho [default: scene_rfa.json renderer.rho_samples].")
@@ -283,11 +287,12 @@ def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, m
                   "max_rho_bias": max_rho_bias, "rho_mae_margin": rho_mae_margin,
                   "rho_mae_tolerance": rho_mae_tolerance, "max_rho_outliers": max_rho_outliers,
                   "max_rho_mae": max_rho_mae}
-    rep = crosscheck_dataset(dataset, heat_dir, split, views, thresholds, scope=scope, rho_spp=rho_spp,
-                             max_depth=max_depth, tir=tir, variant=variant, seed=seed, rho_samples=dataset_rho_samples,
-                             device=device, progress=not quiet)
+    with io.all_or_nothing(heat_dir):   # a refusal at any instance leaves no heatmap in the dataset
+        rep = crosscheck_dataset(dataset, heat_dir, split, views, thresholds, scope=scope, rho_spp=rho_spp,
+                                 max_depth=max_depth, tir=tir, variant=variant, seed=seed,
+                                 rho_samples=dataset_rho_samples, device=device, progress=not quiet)
+        io.write_json(report, rep)
     click.echo(report_table(rep))
-    io.write_json(report, rep)
     click.echo(f"crosscheck: wrote {report} and {len(rep['instances'])} heatmaps in {heat_dir}")
     if not rep["passed"]:
         click.echo("crosscheck: FAILED (thresholds: " + ", ".join(f"{k}={v}" for k, v in rep["thresholds"].items())

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -50,6 +51,55 @@ def atomic_target(path):
         if isinstance(e, OSError) and e.filename in (None, tmp):   # name the file the user asked for
             raise OSError(e.errno, e.strerror or str(e), str(path)) from None
         raise
+
+
+# atomic_target's temporary: "." + stem + "." + mkstemp's 8 characters + suffix
+_TEMPORARY = re.compile(r"\.(?P<stem>.+)\.[a-z0-9_]{8}(?P<suffix>\.[A-Za-z0-9]+)?")
+
+
+def remove_stale_temporaries(folder) -> list[Path]:
+    """Remove the temporaries of atomic_target that a killed process left in `folder` (not its subfolders); call it
+    where one process owns the folder (a run starting or resuming). Returns what was removed."""
+    folder = Path(folder)
+    gone = [p for p in folder.iterdir() if p.is_file() and _TEMPORARY.fullmatch(p.name)] if folder.is_dir() else []
+    for p in gone:
+        p.unlink(missing_ok=True)
+    return gone
+
+
+@contextlib.contextmanager
+def all_or_nothing(folder, unless=None):
+    """For a command that writes several files into `folder`: if the block raises, the files and folders it added
+    there (and `folder` itself, and its parents, when they were new) are removed, so a refused or failed run leaves
+    nothing behind; what was there before stays (each file is written atomically: old or new). `unless`: a path
+    whose existence then keeps everything (a training run's first checkpoint: from there on it can --resume)."""
+    folder = Path(folder).absolute()
+    new_dirs = [p for p in (folder, *folder.parents) if not p.exists()]
+    before = set(folder.rglob("*")) if folder.exists() else set()
+    try:
+        yield folder
+    except BaseException:
+        if unless is not None and Path(unless).exists():
+            raise
+        added = set(folder.rglob("*")) - before if folder.exists() else set()
+        for p in sorted(added, key=lambda q: len(q.parts), reverse=True):   # deepest first
+            with contextlib.suppress(OSError):
+                p.rmdir() if p.is_dir() and not p.is_symlink() else p.unlink()
+        for p in new_dirs:
+            with contextlib.suppress(OSError):
+                p.rmdir()
+        raise
+
+
+def write_npz(path, arrays: dict[str, np.ndarray]) -> None:
+    """np.savez_compressed into `path` atomically. The zip is closed here, also when a write fails: numpy's own
+    leaves it to the garbage collector, whose retry on a full disk prints a traceback after the error line."""
+    import zipfile
+
+    with atomic_target(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as z:
+        for key, a in arrays.items():
+            with z.open(f"{key}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
 def write_json(path, obj, indent: int | None = 2) -> None:

@@ -81,7 +81,6 @@ def save_checkpoint(path, model, cfg, obj_ids, iteration, optimizer=None, schedu
     `evaluate` / `predict` check a dataset against (None: not stored, the checkpoint cannot be checked). `stream`
     (reflow6d.train.DataStream): the training data's position and generators, for an exact --resume. `ema`: the
     AveragedModel of the weights (train.ema), resumed with them. `extra`: more keys (best.pt: its validation)."""
-    import torch
 
     from .data import T_UNIT
 
@@ -96,8 +95,39 @@ def save_checkpoint(path, model, cfg, obj_ids, iteration, optimizer=None, schedu
     if ema is not None:
         state["ema_state_dict"] = ema.state_dict()
     state.update(extra or {})
-    with io.atomic_target(path) as tmp:
-        torch.save(state, tmp)
+    torch_save(state, path)
+
+
+class _KeepWriteError:
+    """The file torch.save writes through, keeping the OSError of a failed write: torch's zip writer turns it into
+    a RuntimeError ("unexpected pos ...") that names neither the file nor the reason (a full disk)."""
+
+    def __init__(self, f):
+        self.f, self.error = f, None
+
+    def write(self, data):
+        try:
+            return self.f.write(data)
+        except OSError as e:
+            self.error = e
+            raise
+
+    def flush(self):
+        self.f.flush()
+
+
+def torch_save(obj, path) -> None:
+    """torch.save into `path` atomically (io.atomic_target); a failed write is the OSError naming `path`."""
+    import torch
+
+    with io.atomic_target(path) as tmp, open(tmp, "wb") as f:
+        out = _KeepWriteError(f)
+        try:
+            torch.save(obj, out)
+        except RuntimeError:
+            if out.error is None:
+                raise
+            raise OSError(out.error.errno, out.error.strerror, str(path)) from None
 
 
 # what an exported checkpoint keeps: what evaluate / predict need (infer.Predictor.from_checkpoint), no optimiser,
@@ -108,7 +138,6 @@ EXPORT_FIELDS = ("format", "config", "obj_ids", "state_dict", "iteration", "t_un
 def export_checkpoint(path, out) -> dict:
     """Write `out`, the weights-only copy of checkpoint `path` (EXPORT_FIELDS and "weights_only": True), which
     `evaluate` and `predict` read as they read `path` and `--resume` refuses. Returns it."""
-    import torch
 
     path, out = Path(path), Path(out)
     if not path.is_file():
@@ -119,6 +148,5 @@ def export_checkpoint(path, out) -> dict:
     if not isinstance(st, dict) or {"config", "obj_ids", "state_dict"} - set(st):
         raise InputError(path, "not a reflow6d checkpoint (needs config, obj_ids, state_dict)")
     slim = {k: st[k] for k in EXPORT_FIELDS if k in st} | {"weights_only": True}
-    with io.atomic_target(out) as tmp:
-        torch.save(slim, tmp)
+    torch_save(slim, out)
     return slim

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from matting_render.cli import Finite
 from matting_render.errors import InputError
 
 from .boxes import box_comparison, box_folder, check_box_noise
@@ -49,8 +50,12 @@ def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, dev
     cfg = apply_ablations(load_config(config_path, overrides, settings), ablation)
     if ablation:
         check(cfg, " ".join(f"--ablation {a}" for a in ablation))
+    from matting_render.io import all_or_nothing
+
     for obj_specs, run_dir in plan_runs(data_root, objs, out_dir, per_object):
-        res = train(data_root, obj_specs, cfg, run_dir, resume=resume, progress=not quiet, stop_at=stop_at)
+        # a run that fails before its first checkpoint (a full disk) leaves nothing; after it, what --resume needs
+        with all_or_nothing(run_dir, unless=Path(run_dir) / "last.pt"):
+            res = train(data_root, obj_specs, cfg, run_dir, resume=resume, progress=not quiet, stop_at=stop_at)
         if int(os.environ.get("RANK", "0")) == 0:
             for line in run_summary(res, run_dir):
                 click.echo(line)
@@ -69,7 +74,7 @@ def train_cmd(data_root, objs, config_path, out_dir, iterations, batch_size, dev
               help="Output folder: metrics.json, metrics.md, the BOP results CSV, overlays/.")
 @click.option("--detections", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="BOP detections JSON to take the boxes from (default: the GT visible boxes).")
-@click.option("--box-noise", "box_noise", type=click.FloatRange(min=0), multiple=True, metavar="SIGMA",
+@click.option("--box-noise", "box_noise", type=Finite(min=0), multiple=True, metavar="SIGMA",
               help="Jitter the GT visible boxes like a detector's, as the paper evaluates on detections: centre "
                    "shifted by N(0, SIGMA) of the box size per axis, each side scaled by exp(N(0, SIGMA)), "
                    "clipped to the image (a box left empty is a missed detection); 0: the GT boxes. Repeatable: "
@@ -114,16 +119,16 @@ def evaluate_cmd(data, split, checkpoint, out, detections, box_noise, box_seed, 
         click.echo(f"wrote {paths['metrics_json']}, {paths['metrics_md']}, {paths['csv']} and "
                    f"{len(paths['overlays'])} overlays in {Path(out) / 'overlays'}")
         return
-    rows = []
-    for noise in noises:
-        m, _ = evaluate_checkpoint(data, split, list(checkpoint), Path(out) / box_folder(noise), box_noise=noise,
-                                   **kw)
-        rows.append((noise, m))
-    md = Path(out) / "boxes.md"
-    from matting_render.io import atomic_target
+    from matting_render.io import all_or_nothing, atomic_target
 
-    with atomic_target(md) as tmp:
-        tmp.write_text(box_comparison(rows))
+    rows, md = [], Path(out) / "boxes.md"
+    with all_or_nothing(out):    # a refusal at the second setting removes the first's files too
+        for noise in noises:
+            m, _ = evaluate_checkpoint(data, split, list(checkpoint), Path(out) / box_folder(noise),
+                                       box_noise=noise, **kw)
+            rows.append((noise, m))
+        with atomic_target(md) as tmp:
+            tmp.write_text(box_comparison(rows))
     click.echo(md.read_text())
     click.echo(f"wrote {md} and, per setting, metrics.json, metrics.md, the results CSV and overlays in "
                + ", ".join(str(Path(out) / box_folder(n)) for n in noises))

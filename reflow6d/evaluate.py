@@ -11,7 +11,7 @@ import numpy as np
 
 from matting_render import bop
 from matting_render.errors import InputError
-from matting_render.io import read_image
+from matting_render.io import all_or_nothing, read_image
 
 from . import metrics as M
 from .boxes import check_box_noise, load_detections, target_boxes
@@ -66,13 +66,13 @@ def evaluate_checkpoint(data, split, checkpoint, out, detections=None, method="r
     estimates = _per_predictor(predictors, jobs, lambda p, mine: run_predictor(p, scenes, mine, progress))
     if detections:
         boxes.update(file=str(detections), description=f"detections {detections}")
-    out.mkdir(parents=True, exist_ok=True)
-    csv = write_results(out / results_filename(method, data.name, split), estimates)
     result = evaluate_estimates(data, split, estimates, targets_filename, vsd=vsd, progress=progress)
     result["method"], result["boxes"] = method, boxes
     result["checkpoint"] = str(checkpoints[0]) if len(checkpoints) == 1 else [str(c) for c in checkpoints]
-    overlays = write_overlays(data, split, scenes, estimates, infos, out / "overlays", n_overlays)
-    mj, md = write_reports(result, out, names)
+    with all_or_nothing(out):     # scored first, then written: a refusal leaves no CSV or overlay behind
+        csv = write_results(out / results_filename(method, data.name, split), estimates)
+        overlays = write_overlays(data, split, scenes, estimates, infos, out / "overlays", n_overlays)
+        mj, md = write_reports(result, out, names)
     return result, {"metrics_json": mj, "metrics_md": md, "csv": csv, "overlays": overlays}
 
 
@@ -129,13 +129,13 @@ def evaluate_pack(pack_path, checkpoint, out, method="reflow6d", device="cpu", v
     predictors = _predictors(_checkpoint_files(checkpoint), device, pack.models_info, pack.names, pack.path,
                              pack.path, runtime)
     estimates = test.estimates(predictors, progress)
-    out.mkdir(parents=True, exist_ok=True)
-    csv = write_results(out / results_filename(method, pack.meta["dataset"], test.test["split"]), estimates)
     result = test.score(estimates, vsd, progress)
     result.update(method=method, boxes=test.test["boxes"], pack=str(pack.path))
     files = [str(c) for c in _checkpoint_files(checkpoint)]
     result["checkpoint"] = files[0] if len(files) == 1 else files
-    mj, md = write_reports(result, out, pack.names)
+    with all_or_nothing(out):
+        csv = write_results(out / results_filename(method, pack.meta["dataset"], test.test["split"]), estimates)
+        mj, md = write_reports(result, out, pack.names)
     return result, {"metrics_json": mj, "metrics_md": md, "csv": csv, "overlays": []}
 
 

@@ -101,6 +101,8 @@ def export_onnx(model, input_res: int, f) -> tuple[str, ...]:
 
 
 def _import_onnxruntime():
+    # without this ONNX Runtime's telemetry writes $TMPDIR/.ses (and a database under ~/.cache) on import
+    os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
     try:
         import onnx  # noqa: F401 -- torch.onnx.export needs it
         import onnxruntime
@@ -203,16 +205,29 @@ class Predictor:
         self.path = path                       # the checkpoint file, to name in messages
         self.runtime = resolve_runtime(runtime, device)
         # the network as predict() runs it: outputs within 1e-4 of eager's (tests/test_infer_speed_paths.py)
-        self.network = torch_network(model)
-        if self.runtime == "onnx":
+        self._network, self._runtime_asked = torch_network(model), runtime
+        self._onnx_pending = self.runtime == "onnx"
+
+    @property
+    def network(self):
+        """The network as predict() runs it. The ONNX export is made on first use, so a run refused before its
+        first prediction leaves no .onnx behind."""
+        if self._onnx_pending:
+            self._onnx_pending = False
             try:
-                self.network = OnnxNetwork(model, cfg.data.input_res, onnx_cache_file(path) if path else None)
+                self._network = OnnxNetwork(self.model, self.cfg.data.input_res,
+                                            onnx_cache_file(self.path) if self.path else None)
             except Exception as e:  # noqa: BLE001 -- auto: a network the exporter cannot take runs in PyTorch
-                if runtime != "auto":
+                if self._runtime_asked != "auto":
                     raise
                 print(f"warning: ONNX export failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
                       "running the network in PyTorch", file=sys.stderr)
                 self.runtime = "torch"
+        return self._network
+
+    @network.setter
+    def network(self, fn):   # another way to run the model (bench/gpu_learner.py: AMP)
+        self._network, self._onnx_pending = fn, False
 
     @classmethod
     def from_checkpoint(cls, path, device: str = "cpu", runtime: str = "auto") -> Predictor:

@@ -113,7 +113,7 @@ def write_pack(root, cfg: Config, out, obj_specs=(), test_split: str = "test", c
                targets_filename: str = bop.TARGETS_FILE, progress: bool = True) -> dict:
     """Pack DATASET/<cfg.data.split> (training windows) and DATASET/<test_split> (test crops; "" for none) into
     `out`; returns the meta written."""
-    from matting_render.io import atomic_target
+    from matting_render.io import write_npz
 
     from .data import BOPMatteDataset
     from .metrics import MAX_SYM_DISC_STEP
@@ -140,6 +140,5 @@ def write_pack(root, cfg: Config, out, obj_specs=(), test_split: str = "test", c
     arrays["meta"] = np.frombuffer(json.dumps(jsonable(meta)).encode(), np.uint8)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_target(out) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
+    write_npz(out, arrays)   # a full disk is one line, no temporary left
     return meta

@@ -30,8 +30,15 @@ def load_targets(dataset_dir, split, scenes, targets_filename=bop.TARGETS_FILE) 
     else derived from the GT as BOP derives it (instances with visib_fract >= 0.1). `scenes`: bop.read_split."""
     targets = bop.read_targets(dataset_dir, targets_filename) if split == "test" else None
     if targets is not None:
-        return [t for t in targets if t["scene_id"] in scenes], str(Path(dataset_dir) / targets_filename)
+        targets = [t for t in targets if t["scene_id"] in scenes]
+        if not targets:   # a metric over zero items is not 0: refused before anything runs or is written
+            raise InputError(Path(dataset_dir) / targets_filename, f"no targets in the scenes of split {split}: "
+                                                                   "nothing to score")
+        return targets, str(Path(dataset_dir) / targets_filename)
     targets = [t for scene_id, sc in scenes.items() for t in bop.derive_targets(scene_id, sc.gt, sc.gt_info)]
+    if not targets:
+        raise InputError(Path(dataset_dir) / split, f"no targets (GT instances with visib_fract >= "
+                                                    f"{bop.TARGET_MIN_VISIB}): nothing to score")
     return targets, f"derived from scene_gt_info (visib_fract >= {bop.TARGET_MIN_VISIB})"
 
 

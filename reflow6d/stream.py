@@ -7,6 +7,8 @@ import itertools
 
 from matting_render.errors import InputError
 
+MAX_REPEATS = 4    # a batch may exceed the training set (drawn with replacement) up to this factor
+
 
 def make_loader(ds, tc, world: int, data_root, device=None):
     """(loader, sampler): shuffled full batches; one process's share of the set under DDP. With data.num_workers,
@@ -14,6 +16,9 @@ def make_loader(ds, tc, world: int, data_root, device=None):
     augmentation stream (CropDataset.rng: seeded from the worker's torch seed). Page-locked batches on CUDA."""
     import torch
 
+    if tc.batch_size > MAX_REPEATS * len(ds):   # a batch of mostly repeats whose memory buys nothing
+        raise InputError(data_root, f"train.batch_size {tc.batch_size} is more than {MAX_REPEATS} times the "
+                                    f"{len(ds)} training instances; lower train.batch_size")
     if world > 1:
         sampler = torch.utils.data.distributed.DistributedSampler(ds, shuffle=True, seed=tc.seed)
     else:

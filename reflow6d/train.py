@@ -392,6 +392,8 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
     if is_pack(data_root):
         pack = read_pack(data_root)
     device, rank, world = _setup_distributed(cfg.train.device)
+    if rank == 0:   # a checkpoint save killed midway (SIGKILL) left its .last.*.pt temporary
+        io.remove_stale_temporaries(out_dir)
     _seed_everything(cfg.train.seed + rank)
     run = _build(data_root, obj_specs, cfg, device, rank, world, out_dir / "last.pt", pack)
     run.objects = pack.objects_record(run.obj_ids) if pack is not None else checkpoint_objects(data_root, run.obj_ids)
@@ -459,7 +461,8 @@ def plan_runs(data_root, obj_specs, out_dir, per_object: bool = False) -> list[t
 def run_summary(res: dict, run_dir: Path) -> list[str]:
     """What a `train` command prints after a run: the loss balance and the files written."""
     balance = loss_balance(run_dir / "log.csv")
-    curves = f", {run_dir / 'curves.png'}" if (run_dir / "curves.png").is_file() else ""
-    return ["loss terms, first -> last logged iteration: "
-            + ", ".join(f"{k} {a:.4g} -> {b:.4g}" for k, (a, b) in balance.items()),
-            f"wrote {res['checkpoint']} (iteration {res['iteration']}), {run_dir / 'log.csv'}{curves}"]
+    files = [p for p in (run_dir / "log.csv", run_dir / "curves.png") if p.is_file()]
+    lines = ["loss terms, first -> last logged iteration: "
+             + ", ".join(f"{k} {a:.4g} -> {b:.4g}" for k, (a, b) in balance.items())] if balance else [
+        "no iteration trained (--iterations 0): last.pt holds the initial weights, no log.csv"]
+    return lines + [f"wrote {res['checkpoint']} (iteration {res['iteration']})" + "".join(f", {p}" for p in files)]

@@ -105,13 +105,15 @@ def _save(path, seed=0):
 
 def test_the_onnx_export_is_cached_beside_the_checkpoint_and_redone_when_it_changes(tmp_path):
     ckpt = _save(tmp_path / "m.pt")
-    Predictor.from_checkpoint(ckpt, runtime="onnx")
+    assert Predictor.from_checkpoint(ckpt, runtime="onnx") and not list(tmp_path.glob("*.onnx"))   # at first use
+    assert Predictor.from_checkpoint(ckpt, runtime="onnx").network
     (first,) = tmp_path.glob("m.pt.*.onnx")
     stamp = first.stat().st_mtime_ns
     p = Predictor.from_checkpoint(ckpt, runtime="onnx")       # reused, not exported again
-    assert first.stat().st_mtime_ns == stamp and p.runtime == "onnx"
+    assert p.network and first.stat().st_mtime_ns == stamp and p.runtime == "onnx"
     _save(ckpt, seed=1)                                        # retrained under the same name
     q = Predictor.from_checkpoint(ckpt, runtime="onnx")
+    assert q.network
     (second,) = tmp_path.glob("m.pt.*.onnx")                   # the stale export is gone
     assert second != first and not list(tmp_path.glob(".*.tmp"))
     img, coord, idx = _inputs(2)
@@ -140,10 +142,10 @@ def test_auto_runs_a_network_the_exporter_refuses_in_pytorch_with_a_warning(monk
     cfg.model.head_channels, cfg.data.input_res = 32, RES
     monkeypatch.setattr(infer, "export_onnx", refuse)
     p = Predictor(_model(n_objects=1), cfg, [1])
-    assert p.runtime == "torch"
+    assert p.network and p.runtime == "torch"     # exported on first use
     assert "warning: ONNX export failed (RuntimeError: Unsupported operator); running" in capsys.readouterr().err
     with pytest.raises(RuntimeError, match="Unsupported operator"):
-        Predictor(_model(n_objects=1), cfg, [1], runtime="onnx")
+        assert Predictor(_model(n_objects=1), cfg, [1], runtime="onnx").network
 
 
 def test_predict_without_onnxruntime_is_one_error_line(tmp_path, monkeypatch):

@@ -16,6 +16,7 @@ import sys
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 import trimesh
 import yaml
@@ -223,3 +224,195 @@ def test_resume_and_evaluate_refuse_a_damaged_checkpoint_in_one_line(trained, tm
     line = assert_refused(code, err, str(run / "last.pt"), "cannot read checkpoint")
     assert "weights_only" not in line
     assert files_under(tmp_path) == before
+
+
+# ------------------------------------------------------------------------------------------ issue 27
+def cli(pkg: str, *args, tmpdir: Path, limit_file_bytes=None) -> subprocess.CompletedProcess:
+    """A command line of `pkg` (matting_render or reflow6d) in a fresh process whose $TMPDIR is `tmpdir`."""
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_file_bytes, limit_file_bytes))
+
+    tmpdir.mkdir(exist_ok=True)
+    env = dict(os.environ, TMPDIR=str(tmpdir), TQDM_DISABLE="1")
+    return subprocess.run([sys.executable, "-m", f"{pkg}.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=REPO, env=env, preexec_fn=limit if limit_file_bytes else None)
+
+
+def tree(*roots: Path) -> dict:
+    """Every file under `roots` with its bytes' hash: a dataset untouched, nothing new beside a checkpoint."""
+    import hashlib
+
+    return {str(p): hashlib.md5(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+            for r in roots for p in sorted(Path(r).rglob("*"))}
+
+
+def edit_json(path: Path, fn) -> None:
+    data = json.loads(path.read_text())
+    fn(data)
+    path.write_text(json.dumps(data))
+
+
+def test_every_float_option_refuses_nan_and_infinity(trained, tmp_path):
+    """Issue 27 item 1: one click type (cli.Finite) for every float option of both packages; configs' numbers
+    (YAML, --set) go through validation.number, which refuses them too."""
+    import click
+
+    from matting_render.cli import COMMANDS as MR
+    from matting_render.cli import Finite, LazyGroup
+    from reflow6d.cli import COMMANDS as RF
+
+    for lazy in (MR, RF):
+        group = LazyGroup(lazy=lazy)
+        for name in lazy:
+            for p in group.get_command(None, name).params:
+                if isinstance(p.type, click.types.FloatParamType):
+                    assert isinstance(p.type, Finite), f"{name} {p.opts}: a float option that takes nan"
+    root, ckpt = trained
+    frames = _frames(tmp_path)
+    before, tmp = tree(root, ckpt.parent, frames), tmp_path / "tmp"
+    cases = [
+        ("matting_render", ["annotate", root, "--split", "train_pbr", "--screen-offset-mm", "nan"],
+         "--screen-offset-mm: expected a finite number, got 'nan'"),
+        ("matting_render", ["annotate", root, "--split", "train_pbr", "--ior", "inf"], "--ior: expected a finite"),
+        ("matting_render", ["decode-graycode", frames, "--out", tmp_path / "out", "--min-contrast", "nan"],
+         "--min-contrast"),
+        ("matting_render", ["render", "--config", CFG, "--out", tmp_path / "out", "--set", "scene.distance_mm=.inf"],
+         "scene.distance_mm: expected a finite number"),
+        ("reflow6d", ["evaluate", "--data", root, "--split", "train_pbr", "--checkpoint", ckpt, "--out",
+                      tmp_path / "out", "--box-noise", "nan"], "--box-noise: expected a finite number"),
+        ("reflow6d", ["predict", "--checkpoint", ckpt, "--image", root / "train_pbr/000000/rgb/000000.png",
+                      "--camera", root / "camera.json", "--bbox", "nan,10,20,20", "--obj", "1", "--out",
+                      tmp_path / "out"], "--bbox"),
+        ("reflow6d", ["train", "--data", root, "--out", tmp_path / "out", "--set", "train.lr=.nan"],
+         "train.lr: expected a finite number, got nan"),
+    ]
+    for pkg, args, says in cases:
+        r = cli(pkg, *args, tmpdir=tmp)
+        assert_refused(r.returncode, r.stderr, says)
+        assert "Traceback" not in r.stderr
+    assert not (tmp_path / "out").exists() and not list(tmp.iterdir())
+    assert tree(root, ckpt.parent, frames) == before
+
+
+def test_inconsistent_dataset_files_are_refused_by_the_reader(trained, tmp_path):
+    """Issue 27 item 3: bop.py checks cam_K (9 finite numbers, positive focal lengths), rotations, image and mask
+    sizes as it reads them, for every command (pack, annotate, train here)."""
+    scene = "train_pbr/000000"
+    edits = [
+        ("scene_camera.json", lambda d: d["0"].update(cam_K=[220.0, 0.0, 63.5]), "cam_K must hold 9 numbers, got 3"),
+        ("scene_camera.json", lambda d: d["1"]["cam_K"].__setitem__(0, 0.0) or d["1"]["cam_K"].__setitem__(4, 0.0),
+         "image 1: focal lengths fx 0, fy 0 must be > 0"),
+        ("scene_camera.json", lambda d: d["2"]["cam_K"].__setitem__(4, float("nan")), "non-finite number"),
+        ("scene_gt.json", lambda d: d["3"][0].update(cam_R_m2c=[2, 0, 0, 0, 1, 0, 0, 0, 1]),
+         "image 3 instance 0: cam_R_m2c is not a rotation"),
+    ]
+    tmp = tmp_path / "tmp"
+    for k, (name, edit, says) in enumerate(edits):
+        root = shutil.copytree(trained[0], tmp_path / f"ds{k}")
+        edit_json(root / scene / name, edit)
+        before = tree(root)
+        for pkg, args in (("reflow6d", ["pack", root, "--out", tmp_path / "out/p.npz", "--test-split", ""]),
+                          ("matting_render", ["annotate", root, "--split", "train_pbr"])):
+            r = cli(pkg, *args, tmpdir=tmp)
+            assert_refused(r.returncode, r.stderr, str(root / scene / name), says)
+        assert tree(root) == before
+    root = shutil.copytree(trained[0], tmp_path / "mask")     # a mask_visib/ of another size than the image
+    from matting_render.io import write_png
+
+    write_png(root / scene / "mask_visib/000002_000000.png", np.zeros((10, 10), np.uint8), rgb=False)
+    before = tree(root)
+    r = cli("reflow6d", "pack", root, "--out", tmp_path / "out/p.npz", "--test-split", "", tmpdir=tmp)
+    assert_refused(r.returncode, r.stderr, str(root / scene / "mask_visib/000002_000000.png"),
+                   "size 10x10 differs from the image's 128x96")
+    assert tree(root) == before and not (tmp_path / "out").exists() and not list(tmp.iterdir())
+
+
+def test_evaluation_on_no_targets_is_refused_and_leaves_nothing(trained, tmp_path):
+    """Issue 27 items 4 and 7: zero targets is one line (no 0.0 scores), before the network runs; no ONNX export
+    beside the checkpoint, no output folder, nothing in $TMPDIR."""
+    root = shutil.copytree(trained[0], tmp_path / "ds")
+    (tmp_path / "ckpt").mkdir()
+    ckpt = Path(shutil.copy(trained[1], tmp_path / "ckpt" / "last.pt"))
+    edit_json(root / "train_pbr/000000/scene_gt_info.json",
+              lambda d: [e.update(visib_fract=0.0) for im in d.values() for e in im])
+    shutil.copytree(root / "train_pbr", root / "test")
+    (root / "test_targets_bop19.json").write_text(json.dumps([{"im_id": 0, "inst_count": 1, "obj_id": 1,
+                                                               "scene_id": 7}]))
+    before, tmp = tree(root, tmp_path / "ckpt"), tmp_path / "tmp"
+    for split, says in (("train_pbr", "no targets (GT instances with visib_fract >= 0.1): nothing to score"),
+                        ("test", "no targets in the scenes of split test: nothing to score")):
+        for runtime in ("onnx", "torch"):
+            r = cli("reflow6d", "evaluate", "--data", root, "--split", split, "--checkpoint", ckpt, "--out",
+                    tmp_path / "eval", "--runtime", runtime, "--device", "cpu", tmpdir=tmp)
+            assert_refused(r.returncode, r.stderr, says)
+    assert tree(root, tmp_path / "ckpt") == before
+    assert not (tmp_path / "eval").exists() and not list(tmp.iterdir())
+
+
+def test_remaining_tracebacks_are_one_line(trained, tmp_path):
+    """Issue 27 item 6: predict with a singular or NaN K; pack and train onto a full disk (torch's and zipfile's
+    writers hid the OSError); annotate with a NaN K names scene_camera.json."""
+    root, ckpt = trained
+    tmp, before = tmp_path / "tmp", tree(root, ckpt.parent)
+    for k, (K, says) in enumerate([([0, 0, 63.5, 0, 0, 47.5, 0, 0, 1], "focal lengths fx 0, fy 0 must be > 0"),
+                                   ([float("nan"), 0, 63.5, 0, 220, 47.5, 0, 0, 1], "non-finite number"),
+                                   ([220, 0, 63.5, 0, 220, 47.5, 1, 0, 1], "not an intrinsic matrix")]):
+        cam = tmp_path / f"K{k}.json"
+        cam.write_text(json.dumps({"cam_K": K}))
+        r = cli("reflow6d", "predict", "--checkpoint", ckpt, "--image", root / "train_pbr/000000/rgb/000000.png",
+                "--camera", cam, "--bbox", "10,10,40,40", "--obj", "1", "--out", tmp_path / "pred", tmpdir=tmp)
+        assert_refused(r.returncode, r.stderr, str(cam), says)
+    with small_disk(tmp_path / "disk", "64k") as mounted:
+        limit = None if mounted else 30_000
+        for args, target in ((["pack", root, "--out", tmp_path / "disk/p.npz", "--test-split", ""], "p.npz"),
+                             (["train", "--data", root, "--out", tmp_path / "disk/run", "--iterations", 1, *SMALL_NET],
+                              "run/last.pt")):
+            r = cli("reflow6d", *args, tmpdir=tmp, limit_file_bytes=limit)
+            line = assert_refused(r.returncode, r.stderr, str(tmp_path / "disk" / target))
+            assert ("No space left" in line) if mounted else ("File too large" in line), line
+            assert "Traceback" not in r.stderr and not list((tmp_path / "disk").iterdir())
+    nan_k = shutil.copytree(root, tmp_path / "nan_k")
+    edit_json(nan_k / "train_pbr/000000/scene_camera.json", lambda d: d["0"]["cam_K"].__setitem__(0, float("nan")))
+    r = cli("matting_render", "annotate", nan_k, "--split", "train_pbr", tmpdir=tmp)
+    assert_refused(r.returncode, r.stderr, str(nan_k / "train_pbr/000000/scene_camera.json"), "image 0")
+    assert not (tmp_path / "pred").exists() and not list(tmp.iterdir()) and tree(root, ckpt.parent) == before
+
+
+def test_refused_or_killed_runs_leave_nothing_behind(trained, tmp_path):
+    """Issue 27 item 7: a checkpoint save's temporary from a killed run is gone after --resume; a decode whose
+    writing fails halfway removes what it wrote; predict leaves nothing in $TMPDIR (ONNX Runtime's .ses, torch's
+    torchinductor_USER) and its ONNX export only once it predicts."""
+    root, ckpt = trained
+    run, tmp = shutil.copytree(ckpt.parent, tmp_path / "run"), tmp_path / "tmp"
+    (run / ".last.abcd_123.pt").write_bytes(b"half a checkpoint")      # as a SIGKILL mid-save leaves it
+    r = cli("reflow6d", "train", "--data", root, "--out", run, "--iterations", 2, "--resume", *SMALL_NET, tmpdir=tmp)
+    assert r.returncode == 0, r.stderr
+    assert not (run / ".last.abcd_123.pt").exists() and not [p for p in run.iterdir() if p.name.startswith(".")]
+    frames = _frames(tmp_path)
+    out = tmp_path / "decoded"
+    (out / "flow.png").mkdir(parents=True)       # the previews cannot be written: after the EXRs
+    r = cli("matting_render", "decode-graycode", frames, "--out", out, tmpdir=tmp)
+    assert r.returncode == 2 and len(error_lines(r.stderr)) == 1, r.stderr
+    assert files_under(out) == {"flow.png"}
+    r = cli("reflow6d", "predict", "--checkpoint", run / "last.pt", "--image", root / "train_pbr/000000/rgb/000000.png",
+            "--camera", root / "camera.json", "--bbox", "10,10,40,40", "--obj", "1", "--out", tmp_path / "pred",
+            "--runtime", "onnx", tmpdir=tmp)
+    assert r.returncode == 0, r.stderr
+    assert len(list(run.glob("last.pt.*.onnx"))) == 1 and not list(tmp.iterdir())
+
+
+def test_training_edge_cases_are_honest_or_refused(trained, tmp_path):
+    """Issue 27 item 8: --iterations 0 writes the initial weights and says so (no log.csv claimed); a batch far
+    beyond the data (more than stream.MAX_REPEATS times it) is one line and leaves no run folder."""
+    root = trained[0]
+    tmp = tmp_path / "tmp"
+    r = cli("reflow6d", "train", "--data", root, "--out", tmp_path / "zero", "--iterations", 0, *SMALL_NET, tmpdir=tmp)
+    assert r.returncode == 0, r.stderr
+    assert "log.csv" not in r.stdout.splitlines()[-1] and "no iteration trained" in r.stdout
+    assert (tmp_path / "zero/last.pt").is_file() and not (tmp_path / "zero/log.csv").exists()
+    r = cli("reflow6d", "train", "--data", root, "--out", tmp_path / "big", "--iterations", 1, *SMALL_NET,
+            "--batch-size", 1000, tmpdir=tmp)
+    assert_refused(r.returncode, r.stderr, str(root), "train.batch_size 1000 is more than 4 times the 4 training")
+    r = cli("reflow6d", "train", "--data", root, "--out", tmp_path / "neg", "--iterations", -1, *SMALL_NET, tmpdir=tmp)
+    assert_refused(r.returncode, r.stderr, "train.iterations: must be >= 0")
+    assert not (tmp_path / "big").exists() and not (tmp_path / "neg").exists() and not list(tmp.iterdir())
