@@ -1,7 +1,7 @@
 """A slim PyTorch ReFlow6D: 6D pose of transparent objects from refractive flow, attenuation and mask."""
 import os as _os
 
-__version__ = "0.1.0"
+from matting_render import __version__  # noqa: F401 -- one version string for both packages (pyproject's)
 
 # torch._dynamo, imported by the optimizers and the ONNX exporter, makes its cache folder on import: in the user's
 # cache rather than an empty $TMPDIR/torchinductor_USER left by every run (reflow6d compiles nothing by default)

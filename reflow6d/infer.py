@@ -108,7 +108,7 @@ def _import_onnxruntime():
         import onnxruntime
     except ImportError as e:
         raise InputError("--runtime onnx", f"needs onnxruntime and onnx ({e}; pinned in requirements.txt, "
-                                           "`make setup` installs them)") from None
+                                           "`make setup` installs them; pip: the [onnx] extra)") from None
     return onnxruntime
 
 
