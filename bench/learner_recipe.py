@@ -189,7 +189,9 @@ def record(arm: str, stage: int, h: str, pack_hash: str, metrics: dict, stats: d
             "re_median_deg": s["re_median_deg"], "te_median_mm": s["te_median_mm"], **stats,
             "config_hash": h, "pack": pack_hash, "threads": threads,
             "config": None if arm == "control" else resolved(arm),
-            "target_AR": [round(t["AR"], 4) for t in target_scores(metrics)] if "instances" in metrics else None,
+            # per-target AR needs each target's VSD errors: the control's older metrics.json has none
+            "target_AR": ([round(t["AR"], 4) for t in target_scores(metrics)]
+                          if all("vsd" in p for p in metrics.get("instances", [{}])) else None),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform()}}
 
