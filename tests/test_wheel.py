@@ -50,5 +50,5 @@ def test_wheel_renders_packs_and_trains_outside_the_checkout(tmp_path):
     assert any((work / "ds" / "train_pbr").rglob("flow/*.exr"))
     run([bin_ / "reflow6d", "pack", "ds", "--out", "ds.npz", "--config", "reflow6d_cpu"], work, env)
     run([bin_ / "reflow6d", "train", "--data", "ds.npz", "--config", "reflow6d_cpu", "--iterations", "2",
-         "--out", "run", "--quiet"], work, env)
+         "--batch-size", "1", "--out", "run", "--quiet"], work, env)      # one training view
     assert (work / "run" / "last.pt").is_file()
