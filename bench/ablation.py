@@ -95,10 +95,14 @@ def prepare_data() -> Path:
     write_photos()
     for cfg, out in ((DATASETS / "ablation.yaml", DATA), (DATASETS / "ablation_shift.yaml", SHIFT)):
         py("-m", "matting_render.cli", "render", "--config", cfg, "--out", out, "--resume")
-    pack = RUNS / "train.npz"
+    return ensure_pack(DATA, RUNS / "train.npz", MODEL_CONFIG)
+
+
+def ensure_pack(data: Path, pack: Path, model_config: Path) -> Path:
+    """The training split of `data` packed into `pack` (`reflow6d pack`), unless it is there already."""
     if not pack.is_file():
-        RUNS.mkdir(parents=True, exist_ok=True)
-        py("-m", "reflow6d.cli", "pack", DATA, "--out", pack, "--config", MODEL_CONFIG)
+        pack.parent.mkdir(parents=True, exist_ok=True)
+        py("-m", "reflow6d.cli", "pack", data, "--out", pack, "--config", model_config)
     return pack
 
 
@@ -173,14 +177,18 @@ def summary(metrics: dict) -> dict:
 
 
 def training_seconds(log_csv: Path, fallback: float) -> float:
-    """The run's own clock from log.csv: time_s restarts at each sitting (--resume appends), so the sum of each
-    sitting's last time_s (the wall time of this call alone would miss what earlier sittings trained)."""
+    """The run's own clock from log.csv (sitting_seconds of its rows); `fallback` when it has no time."""
     import csv
 
     with open(log_csv) as f:
-        times = [float(r["time_s"]) for r in csv.DictReader(f) if r.get("time_s")]
-    if not times:
-        return fallback
+        rows = list(csv.DictReader(f))
+    return sitting_seconds(rows) if any(r.get("time_s") for r in rows) else fallback
+
+
+def sitting_seconds(rows) -> float:
+    """Training seconds of log.csv rows: time_s restarts at each sitting (--resume appends), so the sum of each
+    sitting's last time_s (the wall time of one call alone would miss what earlier sittings trained)."""
+    times = [float(r["time_s"]) for r in rows if r.get("time_s")]
     return sum(a for a, b in zip(times, times[1:] + [0.0]) if b < a)
 
 

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from ablation import fail, file_hash, summary, target_scores  # noqa: E402 -- bench/ is not a package
+from ablation import ensure_pack, fail, file_hash, sitting_seconds, summary, target_scores  # noqa: E402 -- bench/ is not a package
 
 REPO = Path(__file__).resolve().parent.parent
 LEDGER = REPO / "bench" / "results" / "learner_recipe.json"
@@ -93,11 +93,7 @@ def sets_of(arm: str) -> list[str]:
 
 def prepare_data() -> Path:
     py("-m", "matting_render.cli", "render", "--config", DATA_CONFIG, "--out", DATA, "--resume")
-    pack = RUNS / "train.npz"
-    if not pack.is_file():
-        RUNS.mkdir(parents=True, exist_ok=True)
-        py("-m", "reflow6d.cli", "pack", DATA, "--out", pack, "--config", MODEL_CONFIG)
-    return pack
+    return ensure_pack(DATA, RUNS / "train.npz", MODEL_CONFIG)
 
 
 def arm_hash(arm: str, pack_hash: str) -> str:
@@ -135,17 +131,20 @@ def resolved(arm: str) -> dict:
     return load_config(MODEL_CONFIG, sets_of(arm)).to_dict()
 
 
-def record_config(r: dict) -> dict | None:
-    """The resolved config a record was trained with: its own, or (records written before they kept it) its
-    run folder's config.yaml."""
-    if "config" in r:
-        return r["config"]
-    f = RUNS / r["arm"] / "config.yaml"
+def folder_config(arm: str) -> dict | None:
+    """The resolved config in the arm's run folder (config.yaml, written by `reflow6d train`), None before one."""
+    f = RUNS / arm / "config.yaml"
     if not f.is_file():
         return None
     import yaml
 
     return yaml.safe_load(f.read_text())
+
+
+def record_config(r: dict) -> dict | None:
+    """The resolved config a record was trained with: its own, or (records written before they kept it) its
+    run folder's."""
+    return r["config"] if "config" in r else folder_config(r["arm"])
 
 
 def have(arm: str, stage: int, pack_hash: str) -> bool:
@@ -177,9 +176,8 @@ def log_stats(log_csv: Path, stage: int) -> dict:
             vals = [float(r[k]) for r in rows if r.get(k) and int(r["iteration"]) > prev]
             if vals:
                 shares[k[len("gshare_"):]] = float(np.mean(vals))
-    times = [float(r["time_s"]) for r in rows if r.get("time_s")]
-    train_s = sum(a for a, b in zip(times, times[1:] + [0.0]) if b < a)
-    return {"train_rot_err_deg": float(np.mean(rot)) if rot else None, "grad_shares": shares, "train_s": train_s}
+    return {"train_rot_err_deg": float(np.mean(rot)) if rot else None, "grad_shares": shares,
+            "train_s": sitting_seconds(rows)}
 
 
 def record(arm: str, stage: int, h: str, pack_hash: str, metrics: dict, stats: dict, threads: int) -> dict:
@@ -207,7 +205,7 @@ def run_folder(arm: str, h: str) -> Path:
     if arm == "control":
         stale = marker.is_file() and marker.read_text().strip() != h
     else:
-        trained = record_config({"arm": arm})
+        trained = folder_config(arm)
         stale = trained is not None and config_changes(trained, resolved(arm)) is not None
     if out.exists() and stale:
         print(f"{arm}: {out} was trained with another config; starting it anew", flush=True)
@@ -265,10 +263,10 @@ def run_control(out: Path, h: str, pack_hash: str, stages: list[int], env: dict,
     if (out / "last.pt").is_file():
         args.append("--resume")
     proc = subprocess.Popen([sys.executable, *map(str, args)], cwd=tree, env=env)
-    todo = list(stages)
+    todo, seen = list(stages), {}
     while todo:
         running = proc.poll() is None
-        _snapshot(out, snaps)
+        _snapshot(out, snaps, seen)
         for stage in [s for s in todo if (snaps / f"it{s}.pt").is_file()]:
             _score_control(out, snaps / f"it{stage}.pt", stage, h, pack_hash, env, tree, threads)
             todo.remove(stage)
@@ -291,14 +289,11 @@ def _score_control(out: Path, snap: Path, stage: int, h: str, pack_hash: str, en
           f"rotation error {rec['train_rot_err_deg']:.1f} deg", flush=True)
 
 
-_SEEN: dict = {}    # last.pt -> the mtime it was last read at
-
-
-def _snapshot(out: Path, snaps: Path) -> None:
+def _snapshot(out: Path, snaps: Path, seen: dict) -> None:
     """Copy last.pt to snaps/itN.pt when it holds a stage's iteration N (read from the file's own record, memory-
-    mapped, only when the file changed)."""
+    mapped, only when the file changed since `seen` records it: last.pt -> the mtime it was read at)."""
     last = out / "last.pt"
-    if not last.is_file() or _SEEN.get(last) == last.stat().st_mtime:
+    if not last.is_file() or seen.get(last) == last.stat().st_mtime:
         return
     import torch
 
@@ -307,7 +302,7 @@ def _snapshot(out: Path, snaps: Path) -> None:
         it = int(torch.load(last, map_location="cpu", weights_only=False, mmap=True)["iteration"])
     except Exception:  # noqa: BLE001 -- being replaced right now: the next poll reads it
         return
-    _SEEN[last] = mtime
+    seen[last] = mtime
     if it in STAGES and not (snaps / f"it{it}.pt").is_file():
         shutil.copyfile(last, snaps / f"it{it}.pt.tmp")
         os.replace(snaps / f"it{it}.pt.tmp", snaps / f"it{it}.pt")
