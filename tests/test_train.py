@@ -277,6 +277,15 @@ def test_resume_refuses_a_damaged_checkpoint_or_other_objects(tmp_path):
     assert r.exit_code == 2 and "cannot read checkpoint to resume" in r.output and r.output.count("\n") == 1
 
 
+def _same_run(a, b) -> list[list[dict]]:
+    """Assert two run folders hold the same weights and logged the same losses, bit for bit; their log rows."""
+    wa, wb = (torch.load(d / "last.pt", weights_only=True)["state_dict"] for d in (a, b))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    rows = [list(csv.DictReader(open(d / "log.csv"))) for d in (a, b)]
+    assert [r["total"] for r in rows[0]] == [r["total"] for r in rows[1]]
+    return rows
+
+
 def test_a_killed_and_resumed_run_equals_the_uninterrupted_one(tmp_path, monkeypatch):
     """Same weights and the same logged losses, bit for bit: the resumed run continues the epoch it was killed in
     with the same shuffling, jitter, colour and background draws (5 instances, batch 2: two batches an epoch, so
@@ -307,12 +316,8 @@ def test_a_killed_and_resumed_run_equals_the_uninterrupted_one(tmp_path, monkeyp
     assert torch.load(tmp_path / "killed" / "last.pt", weights_only=True)["iteration"] == 3
     train(root, ["1"], cfg, tmp_path / "killed", resume=True, progress=False)
 
-    whole = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)
-    resumed = torch.load(tmp_path / "killed" / "last.pt", weights_only=True)
-    assert all(torch.equal(whole["state_dict"][k], resumed["state_dict"][k]) for k in whole["state_dict"])
-    rows = [list(csv.DictReader(open(tmp_path / run / "log.csv"))) for run in ("whole", "killed")]
+    rows = _same_run(tmp_path / "whole", tmp_path / "killed")
     assert [r["iteration"] for r in rows[1]] == [str(i) for i in range(1, 8)]
-    assert [r["total"] for r in rows[0]] == [r["total"] for r in rows[1]]
 
 
 def test_stop_at_then_resume_equals_the_uninterrupted_run_and_logs_gradient_shares(tmp_path):
@@ -331,11 +336,7 @@ def test_stop_at_then_resume_equals_the_uninterrupted_run_and_logs_gradient_shar
     assert train(root, ["1"], cfg, tmp_path / "stopped", progress=False, stop_at=4)["iteration"] == 4
     assert torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)["iteration"] == 4
     train(root, ["1"], cfg, tmp_path / "stopped", resume=True, progress=False)
-    whole = torch.load(tmp_path / "whole" / "last.pt", weights_only=True)
-    resumed = torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)
-    assert all(torch.equal(whole["state_dict"][k], resumed["state_dict"][k]) for k in whole["state_dict"])
-    rows = [list(csv.DictReader(open(tmp_path / run / "log.csv"))) for run in ("whole", "stopped")]
-    assert [r["total"] for r in rows[0]] == [r["total"] for r in rows[1]]
+    rows = _same_run(tmp_path / "whole", tmp_path / "stopped")
     shares = {int(r["iteration"]): {k: float(v) for k, v in r.items() if k.startswith("gshare_") and v}
               for r in rows[0]}
     assert sorted(i for i, s in shares.items() if s) == [1, 3, 6]
