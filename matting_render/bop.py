@@ -201,6 +201,18 @@ def object_names(root) -> dict[int, str]:
     return names
 
 
+def resolve_object(spec, obj_ids, names: dict[int, str], where) -> int:
+    """One --obj value (an id, 'obj_000003' or a name of models/objects.yaml) -> one of `obj_ids`; anything else
+    is an InputError at `where` listing what is there."""
+    s = str(spec).strip()
+    digits = s[4:] if s.startswith("obj_") else s
+    oid = int(digits) if digits.isdigit() else {v: k for k, v in names.items()}.get(s)
+    if oid not in obj_ids:
+        known = ", ".join(f"{o} ({names[o]})" if o in names else str(o) for o in sorted(obj_ids))
+        raise InputError(where, f"unknown object {s!r}: there are {known}")
+    return int(oid)
+
+
 def object_iors(root) -> dict[int, float]:
     """obj_id -> ior from models/objects.yaml, for the objects that give one ({} without the file)."""
     p, data = _objects_yaml(root)
@@ -217,21 +229,8 @@ def object_iors(root) -> dict[int, float]:
 def resolve_obj_ids(root, specs) -> list[int]:
     """Object specs (ids, 'obj_000003', or names from models/objects.yaml) -> sorted obj ids; empty: every model."""
     all_ids = sorted(read_models_info(root))
-    if not specs:
-        return all_ids
-    names = {v: k for k, v in object_names(root).items()}
-    out = set()
-    for s in map(str, specs):
-        if s.isdigit() or (s.startswith("obj_") and s[4:].isdigit()):
-            oid = int(s[4:] if s.startswith("obj_") else s)
-        elif s in names:
-            oid = names[s]
-        else:
-            raise InputError(objects_yaml_path(root), f"unknown object {s!r} (known: {sorted(names) or all_ids})")
-        if oid not in all_ids:
-            raise InputError(models_info_path(root), f"object id {oid} not in models_info")
-        out.add(oid)
-    return sorted(out)
+    names = object_names(root)
+    return sorted({resolve_object(s, all_ids, names, models_info_path(root)) for s in specs}) or all_ids
 
 
 # ----------------------------------------------------------------------------------------------- scenes

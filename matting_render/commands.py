@@ -123,7 +123,9 @@ def render_cmd(config, out, views, workers, shard, resume, models_dir, chunk, de
 @click.option("--split", required=True, help="Split folder to annotate (train, test, ...).")
 @click.option("--models-dir", type=click.Path(file_okay=False), default=None,
               help="Folder of obj_XXXXXX.ply models in mm [default: DATASET/models, else DATASET/models_eval].")
-@click.option("--obj", "obj_ids", type=int, multiple=True, help="Only instances of this obj_id (repeatable).")
+@click.option("--obj", "obj_ids", multiple=True,
+              help="Only instances of this object: an obj_id, obj_000003 or a name of models/objects.yaml "
+                   "(repeatable).")
 @click.option("--min-visib", type=Finite(0.0, 1.0), default=None,
               help="Only instances with scene_gt_info visib_fract >= this [default: all].")
 @click.option("--screen-offset-mm", type=Finite(min=0.0, min_open=True), default=None,
@@ -256,8 +258,9 @@ def decode_cmd(frames_dir, out, reference, min_contrast, min_signal):
               help="Samples per pixel of the dataset's rho [default: scene_rfa.json renderer.rho_samples].")
 @click.option("--scope", type=click.Choice(["instance", "overall"]), default="instance", show_default=True,
               help="Apply the thresholds to every instance and the pooled numbers, or to the pooled ones only.")
-@click.option("--rho-spp", type=int, default=1024, show_default=True,
-              help="Mitsuba samples per pixel for rho; 0 skips rho.")
+@click.option("--rho-samples", "--rho-spp", "rho_spp", type=click.IntRange(min=0), default=1024, show_default=True,
+              help="Mitsuba samples per pixel of its rho (the rho sample count, as in render and annotate); 0 skips "
+                   "rho. --rho-spp is the older name.")
 @click.option("--max-depth", type=int, default=16, show_default=True, help="Bounces of the refraction trace.")
 @click.option("--tir", type=click.Choice(["stop", "reflect"]), default="stop", show_default=True,
               help="Total internal reflection in the trace: end the ray (invalid), as Cycles' Refraction BSDF "
@@ -305,7 +308,9 @@ def crosscheck_cmd(dataset, split, views, report, max_median_epe, max_p95_epe, m
 @click.argument("dataset", type=click.Path(file_okay=False))
 @click.option("--background", required=True, type=click.Path(dir_okay=False), help="Background image (resized).")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Folder for the composites.")
-def composite_cmd(dataset, background, out):
+@click.option("--quiet", is_flag=True, help="No progress bar (batch logs); the summary line stays. TQDM_DISABLE=1 "
+                                            "does the same.")
+def composite_cmd(dataset, background, out, quiet):
     """Composite every instance's matte over a new background (TOM-Net: C = (1-m)B + m rho B(p + flow))."""
     from . import bop
     from .io import write_png
@@ -314,7 +319,7 @@ def composite_cmd(dataset, background, out):
     insts = dataset_instances(dataset)
     B = load_background(background, insts[0].width, insts[0].height)
     out = Path(out)
-    for inst in bar(insts, desc="composite", unit="inst"):
+    for inst in bar(insts, enabled=not quiet, desc="composite", unit="inst"):
         m = bop.read_matte(inst)
         C = composite(B, m.flow, m.rho, m.mask)
         write_png(out / f"{inst.name.replace('/', '_')}.png", (np.clip(C, 0, 1) * 255 + 0.5).astype(np.uint8))
@@ -329,11 +334,14 @@ def composite_cmd(dataset, background, out):
               help="Cycles samples of the reference render (its noise bounds the PSNR).")
 @click.option("--report", type=click.Path(dir_okay=False), default=None,
               help="JSON report (default: DATASET/validate.json).")
-def validate_cmd(dataset, background, max_instances, rho_samples, report):
+@click.option("--device", type=click.Choice(DEVICE_CHOICES), default="auto", show_default=True, help=DEVICE_HELP)
+@click.option("--quiet", is_flag=True, help="No progress bar (batch logs); the summary lines stay. TQDM_DISABLE=1 "
+                                            "does the same.")
+def validate_cmd(dataset, background, max_instances, rho_samples, report, device, quiet):
     """Render each object over BACKGROUND in Blender; compare with the dataset matte's composite (PSNR, SSIM)."""
     from .io import write_json
 
-    rows = validate(dataset, background, max_instances, rho_samples)
+    rows = validate(dataset, background, max_instances, rho_samples, device=device, progress=not quiet)
     for r in rows:
         click.echo(f"{r['split']} im {r['im_id']} inst {r['k']} obj {r['obj_id']}: PSNR {r['psnr_box']:.2f} dB "
                    f"(mask {r['psnr_mask']:.2f}), SSIM {r['ssim_box']:.4f}")

@@ -157,18 +157,9 @@ class Pack:
 
     def resolve_obj_ids(self, specs) -> list[int]:
         """Object specs (ids, 'obj_000003', names) -> sorted obj ids of the pack; empty: all of them."""
-        if not specs:
-            return self.obj_ids
-        by_name = {v: k for k, v in self.names.items()}
-        out = set()
-        for s in map(str, specs):
-            digits = s[4:] if s.startswith("obj_") else s
-            oid = int(digits) if digits.isdigit() else by_name.get(s)
-            if oid not in self.obj_ids:
-                raise InputError(self.path, f"unknown object {s!r} (the pack holds {self.obj_ids}, "
-                                            f"{sorted(by_name)})")
-            out.add(oid)
-        return sorted(out)
+        from matting_render.bop import resolve_object
+
+        return sorted({resolve_object(s, self.obj_ids, self.names, self.path) for s in specs}) or self.obj_ids
 
     def objects_record(self, obj_ids) -> dict:
         """reflow6d.checkpoint.checkpoint_objects of the packed dataset for `obj_ids`."""

@@ -54,15 +54,9 @@ def check_box(box, width: int, height: int, where) -> None:
 def resolve_obj(spec, obj_ids, names: dict) -> int | None:
     """--obj (an id, 'obj_000003' or a name the checkpoint stores) -> one of the checkpoint's obj_ids; None: none
     given."""
-    if spec is None:
-        return None
-    s = str(spec)
-    digits = s[4:] if s.startswith("obj_") else s
-    oid = int(digits) if digits.isdigit() else {v: k for k, v in names.items()}.get(s)
-    if oid not in obj_ids:
-        known = ", ".join(f"{o} ({names[o]})" if o in names else str(o) for o in obj_ids)
-        raise InputError("--obj", f"unknown object {s!r}: the checkpoint has {known}")
-    return int(oid)
+    from matting_render.bop import resolve_object
+
+    return None if spec is None else resolve_object(spec, obj_ids, names, "--obj")
 
 
 def _jobs(bbox, detections, obj, predictor_objs) -> list[tuple[int, list, float | None]]:

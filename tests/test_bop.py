@@ -77,6 +77,16 @@ def test_names_and_ids(root):
         bop.resolve_obj_ids(root, ["teapot"])
 
 
+def test_annotate_takes_object_names_as_ids(root):
+    """annotate --obj, as pack, train, evaluate and predict: an id, obj_000002 or a name select the same instances."""
+    from matting_render.dataset.annotate import select
+
+    picked = [{i.obj_id for i in select(root, "train_pbr", [spec], None)} for spec in ("wedge_1", "2", "obj_000002")]
+    assert picked == [{2}, {2}, {2}]
+    with pytest.raises(InputError, match=r"unknown object 'teapot': there are 1 \(wedge_0\), 2 \(wedge_1\)"):
+        select(root, "train_pbr", ["teapot"], None)
+
+
 def test_broken_datasets_are_refused_naming_the_file(root, tmp_path):
     with pytest.raises(InputError, match="split folder not found"):
         bop.instances(root, "test")

@@ -144,7 +144,7 @@ def test_find_libllvm_takes_newest_usable(tmp_path):
 def test_crosscheck_passes_on_sphere_dataset(sphere_dataset, tmp_path):
     """(b) the command agrees with a dataset made from the analytic solution."""
     report = tmp_path / "rep.json"
-    res = _run([sphere_dataset, "--report", report, "--rho-spp", 512])
+    res = _run([sphere_dataset, "--report", report, "--rho-samples", 512])
     assert res.exit_code == 0, res.output
     rep = json.loads(report.read_text())
     assert rep["passed"] and rep["variant"] in ("llvm_ad_rgb", "scalar_rgb")
@@ -186,7 +186,7 @@ def test_crosscheck_fails_on_wrong_ior(sphere_dataset, tmp_path):
         for r in insts:
             r["ior"] = 1.4
     p.write_text(json.dumps(rfa))
-    res = _run([ds, "--views", 1, "--report", tmp_path / "r.json", "--rho-spp", 256])
+    res = _run([ds, "--views", 1, "--report", tmp_path / "r.json", "--rho-samples", 256])
     assert res.exit_code == 1, res.output
     rep = json.loads((tmp_path / "r.json").read_text())
     assert len(rep["instances"]) == 2 and not any(r["passed"] for r in rep["instances"])
@@ -243,7 +243,8 @@ def test_crosscheck_without_rho_samples_is_input_error(sphere_dataset, tmp_path)
     assert res.exit_code == 2
     assert "scene_rfa.json: image 1 instance 0: no renderer.rho_samples" in res.output
     assert not (tmp_path / "r.json").exists()
-    assert _run([ds, "--report", tmp_path / "r.json", "--rho-spp", 256, "--dataset-rho-samples", 2048]).exit_code == 0
+    res = _run([ds, "--report", tmp_path / "r.json", "--rho-samples", 256, "--dataset-rho-samples", 2048])
+    assert res.exit_code == 0
 
 
 # ----------------------------------------------------------------------------------------------- rho noise model
@@ -371,7 +372,7 @@ def test_flow_off_by_one_pixel_fails(blender_datasets, tmp_path):
     ds, p = _copy_with_file(blender_datasets[0], tmp_path, "flow")
     flow, valid = io.read_flow_exr(p)
     io.write_flow_exr(p, np.where(valid[..., None], flow + np.array([1.0, 0.0], np.float32), flow), valid)
-    code, rep = _crosscheck(ds, tmp_path, "--rho-spp", 0)
+    code, rep = _crosscheck(ds, tmp_path, "--rho-samples", 0)
     assert code == 1 and {"epe_median", "epe_p95"} <= set(_failed(rep)), rep["overall"]
     assert abs(rep["overall"]["epe_median"] - 1.0) < 0.15
 
@@ -395,5 +396,5 @@ def test_rho_noisier_than_recorded_fails(blender_datasets, tmp_path):
     at 4096 spp, so that its own noise does not hide the dataset's; Cycles' stratified samples are less noisy than
     the independent ones the expected MAE assumes, so the margin is smaller than 32x suggests.)"""
     code, rep = _crosscheck(blender_datasets[0], tmp_path, "--dataset-rho-samples", 32 * TINY_RHO_SAMPLES,
-                            "--rho-spp", 4096)
+                            "--rho-samples", 4096)
     assert code == 1 and _failed(rep) == ["rho_mae_inliers"], rep["overall"]

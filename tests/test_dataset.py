@@ -283,7 +283,14 @@ def test_validate_matte_explains_refraction(dataset, tmp_path):
     yy, xx = np.mgrid[0:96, 0:128] / 96.0
     img = np.stack([0.5 + 0.4 * np.sin(6 * xx + 1), 0.5 + 0.4 * np.sin(5 * yy), 0.5 + 0.3 * np.cos(4 * (xx + yy))], -1)
     write_png(tmp_path / "bg.png", (img * 255 + 0.5).astype(np.uint8))
-    rows = validate(dataset[1], tmp_path / "bg.png", max_instances=2, rho_samples=512)
+    # the command line: --device auto on a machine without a GPU is the CPU; --quiet leaves the summary lines only
+    res = CliRunner().invoke(main, ["validate", str(dataset[1]), "--background", str(tmp_path / "bg.png"),
+                                    "--max-instances", "2", "--rho-samples", "512",
+                                    "--report", str(tmp_path / "v.json"), "--quiet"])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    assert "it/s" not in res.output and len(lines) == 4 and lines[0].startswith("device: cpu"), res.output
+    rows = json.loads((tmp_path / "v.json").read_text())["instances"]
     assert np.mean([r["psnr_box"] for r in rows]) >= 24.0, rows
     assert min(r["ssim_box"] for r in rows) > 0.8, rows
 

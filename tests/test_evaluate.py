@@ -764,7 +764,7 @@ def test_predict_obj_takes_a_name_or_an_id_and_names_the_choices(named, tmp_path
     names = {1: "box", 2: "cylinder"}
     assert [resolve_obj(s, [1, 2], names) for s in ("box", "2", "obj_000001", None)] == [1, 2, 1, None]
     res = CliRunner().invoke(main, _predict_args(named[0], tmp_path, named[1]) + ["--obj", "mug", "--runtime", "torch"])
-    assert "unknown object 'mug': the checkpoint has 1 (box), 2 (cylinder)" in _one_error_line(res, "--obj")
+    assert "unknown object 'mug': there are 1 (box), 2 (cylinder)" in _one_error_line(res, "--obj")
 
 
 @pytest.mark.slow

@@ -360,7 +360,7 @@ def _require_rho_samples(scenes: list[InstanceScene]) -> None:
         if s.rho_samples is None:
             raise InputError(s.inst.json_path("scene_rfa"), f"image {s.inst.im_id} instance {s.inst.gt_index}: "
                              "no renderer.rho_samples (the rho check judges rho against the noise of its sample "
-                             "count); give --dataset-rho-samples N, or --rho-spp 0 to skip rho")
+                             "count); give --dataset-rho-samples N, or --rho-samples 0 to skip rho")
 
 
 def crosscheck_dataset(dataset, heatmap_dir, split: str | None = None, views: int | None = None,

@@ -438,8 +438,9 @@ class Run:
                 d.rmdir()   # only when empty
 
 
-def select(root, split: str, obj_ids, min_visib) -> list[bop.Instance]:
-    insts = bop.instances(root, split, obj_ids or None, min_visib)
+def select(root, split: str, objs, min_visib) -> list[bop.Instance]:
+    """The split's GT instances of `objs` (--obj values: ids, 'obj_000003' or names; empty: all) at `min_visib`."""
+    insts = bop.instances(root, split, bop.resolve_obj_ids(root, objs) if objs else None, min_visib)
     if not insts:
         raise InputError(Path(root) / split, "no GT instances to annotate (check --obj and --min-visib)")
     return insts

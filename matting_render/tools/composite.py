@@ -134,11 +134,15 @@ def compare_with_render(inst, frames_dir: Path, background: np.ndarray) -> dict:
 
 
 def validate(dataset, background, max_instances: int | None = None, rho_samples: int = 128,
-             threads: int = 0) -> list[dict]:
-    """Blender render of each object over `background` vs the composite of its dataset matte."""
+             threads: int = 0, device: str = "auto", progress: bool = True, chunk: int = 4) -> list[dict]:
+    """Blender render of each object over `background` vs the composite of its dataset matte; `chunk` views per
+    Blender process (the progress bar moves once per process), on `device` (devices.DEVICE_CHOICES)."""
+    from ..dataset.work import run_chunks
     from ..io import to_unit_float, write_png
+    from ..render.devices import choose_device
     from ..render.jobs import render_calibration
 
+    device = choose_device(device)     # before the first write: a GPU that is not there is one line, exit 2
     dataset = Path(dataset)
     insts = dataset_instances(dataset)[:max_instances]
     B = load_background(background, insts[0].width, insts[0].height)
@@ -149,7 +153,10 @@ def validate(dataset, background, max_instances: int | None = None, rho_samples:
         write_png(tmp / "background.png", bg8)
         views = [calibration_view(dataset, inst, tmp / f"v{j}", rho_samples, tmp / "background.png")
                  for j, inst in enumerate(insts)]
-        render_calibration(views, threads=threads, work_dir=tmp / "jobs")
+        chunks = [list(range(i, min(i + chunk, len(views)))) for i in range(0, len(views), chunk)]
+        run_chunks(lambda js: render_calibration([views[j] for j in js], threads=threads,
+                                                 work_dir=tmp / f"jobs{js[0]}", device=device),
+                   chunks, 1, "validate", "view", progress)
         return [compare_with_render(inst, tmp / f"v{j}", to_unit_float(bg8)) for j, inst in enumerate(insts)]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
