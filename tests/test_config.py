@@ -143,21 +143,22 @@ def test_resume_accepts_keys_added_later_at_their_defaults(tmp_path):
     another value for a key is refused, naming the config."""
     import json
 
-    from matting_render.dataset.writer import _prepare
+    from matting_render.dataset.writer import _check, _start
 
     cfg = load_config(CONFIGS / "demo.yaml")
     out = tmp_path / "ds"
-    _prepare(cfg, out, resume=False)
+    out.mkdir()
+    _start(cfg, out, _check(cfg, out), alone=True)
     fp_path = out / "render_config.json"
     fp = json.loads(fp_path.read_text())
     for key in ("walls", "hdri_strength"):
         del fp["scene"][key]
     fp_path.write_text(json.dumps(fp))
-    _prepare(cfg, out, resume=True)               # an older dataset: accepted
+    _check(cfg, out)                              # an older dataset: accepted
     fp["scene"]["walls"] = True
     fp_path.write_text(json.dumps(fp))
-    with pytest.raises(InputError, match="rendered with a different config") as e:
-        _prepare(cfg, out, resume=True)
+    with pytest.raises(InputError, match="holds a dataset rendered with another config") as e:
+        _check(cfg, out)                          # with or without --resume
     assert "demo.yaml" in str(e.value)
 
 

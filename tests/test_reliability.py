@@ -246,6 +246,50 @@ def tree(*roots: Path) -> dict:
             for r in roots for p in sorted(Path(r).rglob("*"))}
 
 
+def test_corrupt_asset_files_are_refused_before_rendering(tmp_path):
+    """Issue 27 item 2: every texture, environment map, distractor mesh and background photo a config points at is
+    opened before anything is rendered; a damaged one (Blender would show magenta, or nothing, and exit 0) is one
+    line naming the file and its config key, and no dataset folder appears."""
+    import cv2
+
+    from matting_render.io import write_exr
+
+    good = tmp_path / "good"
+    for sub in ("tex", "hdri", "mesh", "bg"):
+        (good / sub).mkdir(parents=True)
+    cv2.imwrite(str(good / "tex" / "checker.png"), np.full((8, 8, 3), 128, np.uint8))
+    cv2.imwrite(str(good / "hdri" / "flat.hdr"), np.full((8, 16, 3), 0.5, np.float32))
+    trimesh.creation.box((20, 20, 20)).export(good / "mesh" / "box.ply")
+    cv2.imwrite(str(good / "bg" / "photo.jpg"), np.full((32, 32, 3), 90, np.uint8))
+    junk = np.random.default_rng(0).integers(0, 256, 200, np.uint8).tobytes()
+    nan_map = np.full((4, 8), 0.5, np.float32)
+    nan_map[1, 2] = np.nan
+    cases = [("tex", "wood.png", junk, "scene.table_textures_dir: not a readable image"),
+             ("hdri", "sky.hdr", junk, "scene.hdri_dir: not a readable image"),
+             ("hdri", "nan.exr", None, "scene.hdri_dir: not a readable image"),
+             ("mesh", "rock.ply", junk, "scene.distractors_dir: not a readable mesh"),
+             ("bg", "street.jpg", junk, "render.backgrounds_dir: not a readable image")]
+    tmp = tmp_path / "tmp"
+    for n, (sub, name, payload, says) in enumerate(cases):
+        assets = shutil.copytree(good, tmp_path / f"assets{n}")
+        if payload is None:
+            write_exr(assets / sub / name, {"R": nan_map, "G": nan_map, "B": nan_map})
+        else:
+            (assets / sub / name).write_bytes(payload)
+        data = yaml.safe_load(CFG.read_text())
+        data["splits"] = {"train_pbr": {"views": 1, "seed": 1}}
+        data["scene"] = {"kind": "tabletop", "distance_mm": [450, 550], "elevation_deg": [30, 50],
+                         "objects_per_image": [1, 1], "distractors": [1, 1], "screen_offset_mm": 100,
+                         "drop_area_mm": 150, "table_textures_dir": str(assets / "tex"),
+                         "hdri_dir": str(assets / "hdri"), "distractors_dir": str(assets / "mesh")}
+        data["render"].update(backgrounds="dir", backgrounds_dir=str(assets / "bg"))
+        cfg = tmp_path / f"cfg{n}.yaml"
+        cfg.write_text(yaml.safe_dump(data))
+        r = cli("matting_render", "render", "--config", cfg, "--out", tmp_path / f"ds{n}", tmpdir=tmp)
+        assert_refused(r.returncode, r.stderr, str(assets / sub / name), says)
+        assert not (tmp_path / f"ds{n}").exists() and not list(tmp.iterdir())
+
+
 def edit_json(path: Path, fn) -> None:
     data = json.loads(path.read_text())
     fn(data)
@@ -399,6 +443,59 @@ def test_refused_or_killed_runs_leave_nothing_behind(trained, tmp_path):
             "--runtime", "onnx", tmpdir=tmp)
     assert r.returncode == 0, r.stderr
     assert len(list(run.glob("last.pt.*.onnx"))) == 1 and not list(tmp.iterdir())
+
+
+@contextlib.contextmanager
+def another_writer(folder: Path, sharded: bool):
+    """A second process writing into `folder` (it holds the writer's claim, as a render or annotate does)."""
+    code = ("import sys, time\nfrom matting_render.dataset.work import writer_claim\n"
+            f"with writer_claim(sys.argv[1], sharded={sharded}):\n    print('held', flush=True)\n    time.sleep(120)")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(folder)], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        yield
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_two_writers_on_one_folder_and_another_config_are_refused(trained, tmp_path):
+    """Issue 27 item 5: one writer per dataset unless sharded. While a render or annotate writes into a folder a
+    second unsharded one (or a shard, while an unsharded one writes) is refused before writing; a folder that
+    holds another config's dataset is refused with or without --resume, so two configs never mix."""
+    from matting_render.config import load_config
+    from matting_render.dataset.annotate import OUTPUTS
+    from matting_render.dataset.writer import _check, _start
+
+    cfg_path, tmp = demo_config(tmp_path), tmp_path / "tmp"
+    out = tmp_path / "ds"
+    out.mkdir()
+    cfg = load_config(cfg_path)
+    _start(cfg, out, _check(cfg, out), alone=True)      # a dataset's header files, as a first run writes them
+    root = shutil.copytree(trained[0], tmp_path / "bop")
+    for kind in OUTPUTS:                                # a plain BOP dataset, as annotate finds it
+        for d in root.glob(f"train_pbr/*/{kind}"):
+            shutil.rmtree(d)
+    before = tree(out, root)
+    with another_writer(out, sharded=False), another_writer(root, sharded=False):
+        for shard in ("0/1", "1/2"):
+            r = cli("matting_render", "render", "--config", cfg_path, "--out", out, "--shard", shard, tmpdir=tmp)
+            assert_refused(r.returncode, r.stderr, str(out), "another run is writing into this dataset"
+                           if shard == "0/1" else "an unsharded run is writing")
+            r = cli("matting_render", "annotate", root, "--split", "train_pbr", "--shard", shard, "--resume",
+                    tmpdir=tmp)
+            assert_refused(r.returncode, r.stderr, str(root), "writing into this dataset")
+    with another_writer(out, sharded=True):
+        r = cli("matting_render", "render", "--config", cfg_path, "--out", out, tmpdir=tmp)
+        assert_refused(r.returncode, r.stderr, "one writer per dataset unless sharded: --shard K/N")
+    edited = yaml.safe_load(cfg_path.read_text())
+    edited["render"]["rgb_samples"] = 8
+    edited["splits"]["train_pbr"]["views"] = 0
+    (tmp_path / "edited.yaml").write_text(yaml.safe_dump(edited))
+    for resume in ([], ["--resume"]):
+        r = cli("matting_render", "render", "--config", tmp_path / "edited.yaml", "--out", out, *resume, tmpdir=tmp)
+        assert_refused(r.returncode, r.stderr, "edited.yaml", "holds a dataset rendered with another config")
+    assert tree(out, root) == before and not list(tmp.iterdir())
 
 
 def test_training_edge_cases_are_honest_or_refused(trained, tmp_path):

@@ -1,6 +1,5 @@
 """Sharding for SLURM arrays (--shard auto), the merge lock, and the start-up clean-up that must leave other
 shards' writes in progress alone. No renders."""
-import fcntl
 import os
 import subprocess
 import sys
@@ -53,25 +52,43 @@ def test_clean_up_leaves_another_shards_write_in_progress(tmp_path):
     stale = folder / ".000000_000000.abc.png"
     stale.write_bytes(b"old")
     os.utime(stale, (time.time() - 2 * work.STALE_TEMP_S,) * 2)
-    writer = os.open(tmp_path, os.O_RDONLY)   # the other shard's presence (what work.alone_in holds)
-    fcntl.flock(writer, fcntl.LOCK_SH)
-    try:
+    with work.writer_claim(tmp_path, sharded=True) as first:   # the other shard, writing
+        assert first
         with atomic_target(folder / "000001_000000.png") as tmp:
             tmp.write_bytes(b"half")
-            work.clean_temp_files(tmp_path, ["train"])     # another shard starts now
+            with work.writer_claim(tmp_path, sharded=True) as alone:    # another shard starts now
+                assert not alone
+                work.clean_temp_files(tmp_path, ["train"], alone)
             with open(tmp, "ab") as f:
                 f.write(b" and the rest")
-    finally:
-        os.close(writer)
     assert (folder / "000001_000000.png").read_bytes() == b"half and the rest"
     assert not stale.exists()
+
+
+def test_one_writer_per_dataset_unless_sharded(tmp_path):
+    """An unsharded run holds the folder alone: a second one, or a shard, is refused while it writes (FolderBusy,
+    before anything is written); shards share it, and an unsharded run cannot start among them."""
+    with work.writer_claim(tmp_path, sharded=False) as alone:
+        assert alone
+        for sharded in (False, True):
+            with pytest.raises(work.FolderBusy, match="writing into this dataset"):
+                with work.writer_claim(tmp_path, sharded=sharded):
+                    pass
+    with work.writer_claim(tmp_path, sharded=True), work.writer_claim(tmp_path, sharded=True) as second:
+        assert not second
+        with pytest.raises(work.FolderBusy, match="--shard K/N"):
+            with work.writer_claim(tmp_path, sharded=False):
+                pass
+    with work.writer_claim(tmp_path, sharded=False) as alone:   # released when the runs end
+        assert alone
 
 
 def test_clean_up_alone_removes_a_killed_runs_temporaries(tmp_path):
     folder = work.scene_dir(tmp_path, "train") / ".parts"
     folder.mkdir(parents=True)
     (folder / ".000003.x1.json").write_text("{")          # just written, then the run was killed
-    work.clean_temp_files(tmp_path, ["train"])
+    with work.writer_claim(tmp_path, sharded=False) as alone:
+        work.clean_temp_files(tmp_path, ["train"], alone)
     assert not list(folder.iterdir())
 
 

@@ -467,26 +467,28 @@ def annotate_dataset(root, split: str, opts: Options = Options(), obj_ids=None, 
                      report=None, progress: bool = True, device: str = "auto") -> dict:
     """Annotate (the shard's part of) one split on `device` (devices.DEVICE_CHOICES); returns counts, timing and
     the report rows of its units."""
-    from .work import chunked, run_chunks, worker_threads
+    from .work import chunked, run_chunks, worker_threads, writer_claim
 
     device = choose_device(device)     # before the first write: a GPU that is not there is one line, exit 2
     root = Path(root)
     report = Path(report) if report else root / REPORT
     units, todo, run, models = prepare(root, split, opts, obj_ids, min_visib, shard, resume)
-    try:
-        (root / ".work").mkdir(exist_ok=True)   # the first write: a read-only dataset stops here
-        write_repaired(models)
-        for u in todo:
-            drop_temporaries(u)
-        annotator = Annotator(root, models, opts, worker_threads(workers), device)
-        seconds = run_chunks(annotator.render_chunk, chunked(todo, workers, chunk), workers, f"annotate {split}",
-                             "inst", progress, weight=lambda c: sum(len(u.instances) for u in c))
-        rows = rebuild(root, split, report)
-    except BaseException as e:
-        run.cleanup(todo)
-        if isinstance(e, OSError):    # read-only dataset, full disk: one line naming the file
-            raise InputError(e.filename or root, e.strerror or str(e)) from None
-        raise
+    with writer_claim(root, sharded=shard[1] > 1):   # one annotate per dataset unless sharded; refused: no writes
+        try:
+            (root / ".work").mkdir(exist_ok=True)   # the first write: a read-only dataset stops here
+            write_repaired(models)
+            for u in todo:
+                drop_temporaries(u)
+            annotator = Annotator(root, models, opts, worker_threads(workers), device)
+            seconds = run_chunks(annotator.render_chunk, chunked(todo, workers, chunk), workers,
+                                 f"annotate {split}", "inst", progress,
+                                 weight=lambda c: sum(len(u.instances) for u in c))
+            rows = rebuild(root, split, report)
+        except BaseException as e:
+            run.cleanup(todo)
+            if isinstance(e, OSError):    # read-only dataset, full disk: one line naming the file
+                raise InputError(e.filename or root, e.strerror or str(e)) from None
+            raise
     run.cleanup(todo)
     mine = {(i.split, i.scene_id, i.im_id, i.gt_index) for u in units for i in u.instances}
     rows = [r for r in rows if (r["split"], r["scene_id"], r["im_id"], r["gt_index"]) in mine]

@@ -93,35 +93,55 @@ def scene_json_lock(out):
         lock.release()
 
 
-# dataset folder -> an open descriptor holding a shared flock on it for this process's life (released on exit, a
-# kill included): a run that can take it exclusively knows no other run is writing there
-_PRESENCE: dict[str, int] = {}
+class FolderBusy(InputError):
+    """Another run is writing into the dataset folder in a way this one may not join (nothing was written)."""
 
 
-def alone_in(out) -> bool:
-    """Mark this process as a run writing into `out` (a shared flock on the folder, kept) and say whether it is
-    the only one. False where the file system refuses flock (NFS, Lustre): other runs may be writing."""
-    key = str(Path(out).resolve())
+@contextlib.contextmanager
+def writer_claim(out, sharded: bool):
+    """Hold a flock on the dataset folder while this run writes into it; yields whether the run is alone there.
+    An unsharded run must be the only writer and holds the folder exclusively, so a second one (or a shard)
+    is refused; shards share it and are refused only while an unsharded run holds it. Where the file system
+    refuses flock (NFS without lockd, some Lustre mounts), nothing is known: yields False (docs/CLUSTER.md)."""
+    out = Path(out)
     try:
-        fd = _PRESENCE.get(key)
-        if fd is None:
-            fd = _PRESENCE[key] = os.open(key, os.O_RDONLY)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            alone = True
-        except BlockingIOError:
-            alone = False
-        fcntl.flock(fd, fcntl.LOCK_SH)
-        return alone
+        fd = os.open(out, os.O_RDONLY)
     except OSError:
+        yield False
+        return
+    try:
+        yield _claim(fd, out, sharded)
+    finally:
+        os.close(fd)   # releases the flock
+
+
+def _claim(fd: int, out: Path, sharded: bool) -> bool:
+    busy = ("another run is writing into this dataset (one writer per dataset unless sharded: --shard K/N); "
+            "wait for it, or give another --out")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        if not sharded:
+            raise FolderBusy(out, busy) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise FolderBusy(out, "an unsharded run is writing into this dataset; wait for it") from None
+        except OSError:
+            return False
         return False
+    except OSError:   # no flock here
+        return False
+    if sharded:
+        fcntl.flock(fd, fcntl.LOCK_SH)   # other shards may join (an unsharded run may not)
+    return True
 
 
-def clean_temp_files(out, splits, stale_s: float = STALE_TEMP_S) -> None:
+def clean_temp_files(out, splits, alone: bool, stale_s: float = STALE_TEMP_S) -> None:
     """Remove temporaries a killed run left (atomic writers' hidden names): all of them when no other run writes
-    into `out` (alone_in), else only those untouched for `stale_s`: a younger one may be another shard's file
-    being written right now."""
-    cutoff = float("inf") if alone_in(out) else time.time() - stale_s
+    into `out` (`alone`, from writer_claim), else only those untouched for `stale_s`: a younger one may be
+    another shard's file being written right now."""
+    cutoff = float("inf") if alone else time.time() - stale_s
     for split in splits:
         d = scene_dir(out, split)
         for sub in bop.MAP_DIRS + (".parts", ""):   # the folders render writes (maps.RENDERED)

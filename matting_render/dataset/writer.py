@@ -28,6 +28,7 @@ from ..render.jobs import DEFAULT_WORKERS
 from .instance_files import Passes, amodal_extent, gt_info, rfa_entry, write_maps
 from .work import (
     SCENE_ID,
+    FolderBusy,
     Task,
     chunked,
     clean_temp_files,
@@ -40,6 +41,7 @@ from .work import (
     undo_failed_run,
     work_dir,
     worker_threads,
+    writer_claim,
 )
 
 
@@ -259,46 +261,59 @@ def check_scenes_fit(cfg: DatasetConfig, models) -> None:
             sample_scene(cfg, geoms, split.seed, 0)
 
 
-def _prepare(cfg: DatasetConfig, out: Path, resume: bool) -> list:
-    """Everything that can refuse the job, before the first write; then models, fingerprint and camera."""
-    from ..io import read_json, write_json
+def _check(cfg: DatasetConfig, out: Path) -> list:
+    """Everything that can refuse the job, before the first write; returns the models. A folder that holds a
+    dataset of another config is refused with or without --resume: adding to it would mix two configs."""
+    from ..io import read_json
+    from ..scenes.assets import check_assets
     from . import models as mdl
 
     fp_path = out / "render_config.json"
-    fp = config_fingerprint(cfg)
-    if fp_path.is_file() and resume and _comparable(read_json(fp_path)) != _comparable(fp):
-        raise InputError(cfg.path, f"{out} was rendered with a different config; use another --out "
-                                   "(or rerun without --resume to start over)")
+    if fp_path.is_file() and _comparable(read_json(fp_path)) != _comparable(config_fingerprint(cfg)):
+        raise InputError(cfg.path, f"{out} holds a dataset rendered with another config (its render_config.json); "
+                                   "give another --out, or delete that folder to start over")
     models = mdl.build_models(cfg)        # validates every mesh
+    check_assets(cfg)                     # textures, environment maps, distractors, backgrounds: each opened
     check_scenes_fit(cfg, models)
-    out.mkdir(parents=True, exist_ok=True)
-    mdl.write_models(cfg, out, models)
-    write_json(fp_path, fp)
-    bop.write_camera(out, camera_json(cfg))
-    clean_temp_files(out, cfg.splits)
     return models
+
+
+def _start(cfg: DatasetConfig, out: Path, models, alone: bool) -> None:
+    """The dataset-wide files (models, fingerprint, camera); a killed run's temporaries go."""
+    from ..io import write_json
+    from . import models as mdl
+
+    mdl.write_models(cfg, out, models)
+    write_json(out / "render_config.json", config_fingerprint(cfg))
+    bop.write_camera(out, camera_json(cfg))
+    clean_temp_files(out, cfg.splits, alone)
 
 
 def render_dataset(cfg: DatasetConfig, out, workers: int = DEFAULT_WORKERS, shard: tuple[int, int] = (0, 1),
                    resume: bool = False, chunk: int | None = None, threads: int | None = None,
                    progress: bool = True, device: str = "auto") -> dict:
     """Render (the shard's part of) the dataset into `out` on `device` (devices.DEVICE_CHOICES). Returns counts,
-    timing and the device."""
+    timing and the device. One writer per folder unless sharded (work.writer_claim)."""
     device = choose_device(device)     # before the first write: a GPU that is not there is one line, exit 2
     out = Path(out)
     was = "new" if not out.exists() else "empty" if out.is_dir() and not any(out.iterdir()) else "used"
     tasks = plan(cfg, shard)
     try:
-        models = _prepare(cfg, out, resume)
-        for t in tasks:  # scratch of this shard's images left by a killed run (other shards' stay untouched)
-            shutil.rmtree(work_dir(out, t), ignore_errors=True)
-        if resume:
-            tasks = [t for t in tasks if not part_path(out, t).is_file()]
-        else:
-            for t in tasks:
-                part_path(out, t).unlink(missing_ok=True)
-        seconds, stage_s = _render_tasks(cfg, out, models, tasks, workers, chunk, threads, progress, device)
-        counts = write_scene_jsons(out, cfg)
+        models = _check(cfg, out)
+        out.mkdir(parents=True, exist_ok=True)
+        with writer_claim(out, sharded=shard[1] > 1) as alone:
+            _start(cfg, out, models, alone)
+            for t in tasks:  # scratch of this shard's images left by a killed run (other shards' stay untouched)
+                shutil.rmtree(work_dir(out, t), ignore_errors=True)
+            if resume:
+                tasks = [t for t in tasks if not part_path(out, t).is_file()]
+            else:
+                for t in tasks:
+                    part_path(out, t).unlink(missing_ok=True)
+            seconds, stage_s = _render_tasks(cfg, out, models, tasks, workers, chunk, threads, progress, device)
+            counts = write_scene_jsons(out, cfg)
+    except FolderBusy:
+        raise                          # the other run's folder: nothing of ours is in it
     except BaseException as e:
         undo_failed_run(out, tasks, was)
         if isinstance(e, OSError):    # full disk, read-only folder: one line naming the file (or the dataset)
