@@ -180,6 +180,14 @@ def read_model(root, obj_id: int):
     return io.read_mesh(model_path(root, obj_id))
 
 
+def read_model_and_info(root, infos: dict[int, dict], obj_id: int) -> tuple[dict, object]:
+    """(models_info entry, mesh) of `obj_id`, the entry checked against the mesh (bop_checks.check_model_info)."""
+    from .bop_checks import check_model_info
+
+    mesh = read_model(root, obj_id)
+    return check_model_info(model_info(infos, obj_id, root), mesh, models_info_path(root), obj_id), mesh
+
+
 def _objects_yaml(root) -> tuple[Path, dict]:
     """(path, content) of models/objects.yaml ({obj_id: {name, source, ior}}, as `render` writes it); {} without."""
     p = objects_yaml_path(root)

@@ -1,6 +1,7 @@
 """What the BOP reader (bop.py) checks in the numbers it reads, so that no command takes an inconsistent dataset
 at its word: an intrinsic matrix of 9 finite numbers with positive focal lengths, a rotation that is one, a
-finite translation. Each check raises one InputError naming the file and the entry."""
+finite translation, a models_info entry that describes the model file beside it. Each check raises one InputError
+naming the file and the entry."""
 from __future__ import annotations
 
 import numpy as np
@@ -45,3 +46,26 @@ def check_R(value, path, where: str) -> np.ndarray:
 
 def check_t(value, path, where: str) -> np.ndarray:
     return _numbers(value, 3, path, where, "cam_t_m2c")
+
+
+MODEL_EXTENT_TOL = 0.02   # of the diameter: models_info from models_eval (resampled) still matches models/
+
+
+def check_model_info(info: dict, mesh, path, obj_id: int) -> dict:
+    """A models_info entry against its mesh (mm): a finite positive diameter no smaller than the mesh's largest
+    extent and no larger than its box diagonal; min_* and size_*, where given, the mesh's box. Catches an entry
+    of another object or in other units (metres), which would scale every ADD threshold and the xyz targets."""
+    where = f"obj_id {obj_id}"
+    d = _numbers(info.get("diameter"), 1, path, where, "diameter")[0]
+    if d <= 0:
+        raise InputError(path, f"{where}: diameter {d:g} must be > 0")
+    lo, hi = np.asarray(mesh.bounds, np.float64)
+    size, tol = hi - lo, MODEL_EXTENT_TOL * d
+    if not size.max() - tol <= d <= np.linalg.norm(size) + tol:
+        raise InputError(path, f"{where}: diameter {d:g} mm does not describe the model file (its box is "
+                               f"{' x '.join(f'{x:.4g}' for x in size)} mm): another object, or other units?")
+    for axis, k in enumerate("xyz"):
+        for key, value in ((f"min_{k}", lo[axis]), (f"size_{k}", size[axis])):
+            if key in info and not abs(_numbers(info[key], 1, path, where, key)[0] - value) <= tol:
+                raise InputError(path, f"{where}: {key} {info[key]:g} mm, but the model file's is {value:.4g} mm")
+    return info

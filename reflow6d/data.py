@@ -92,12 +92,12 @@ def object_models(root, obj_ids, n_points: int, n_regions: int, seed: int = 0) -
     info = bop.read_models_info(root)
     models = {}
     for oid in obj_ids:
-        mesh = bop.read_model(root, oid)
+        entry, mesh = bop.read_model_and_info(root, info, oid)
         pts, _ = trimesh.sample.sample_surface(mesh, n_points, seed=seed)
         pts = np.asarray(pts, np.float64)
         lo, hi = mesh.bounds
         fps = farthest_point_sampling(pts, n_regions, (lo + hi) / 2)   # GDRN: the model's bbox centre
-        models[oid] = ObjectModel(oid, pts, fps, bop.model_info(info, oid, root), lo.astype(np.float64),
+        models[oid] = ObjectModel(oid, pts, fps, entry, lo.astype(np.float64),
                                   np.maximum(hi - lo, 1e-6).astype(np.float64))
     return models
 

@@ -126,7 +126,7 @@ def _load_models(dataset_dir, obj_ids, max_sym_disc_step) -> dict[int, ScoringMo
     infos = bop.read_models_info(dataset_dir)
     out = {}
     for o in obj_ids:
-        info, mesh = bop.model_info(infos, o, dataset_dir), bop.read_model(dataset_dir, o)
+        info, mesh = bop.read_model_and_info(dataset_dir, infos, o)
         arrays = (np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
         out[o] = ScoringModel(info, arrays, M.get_symmetry_transformations(info, max_sym_disc_step),
                         M.model_keypoints(info))

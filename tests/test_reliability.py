@@ -340,7 +340,8 @@ def test_every_float_option_refuses_nan_and_infinity(trained, tmp_path):
 
 def test_inconsistent_dataset_files_are_refused_by_the_reader(trained, tmp_path):
     """Issue 27 item 3: bop.py checks cam_K (9 finite numbers, positive focal lengths), rotations, image and mask
-    sizes as it reads them, for every command (pack, annotate, train here)."""
+    sizes, and models_info against the model files as it reads them, for every command (pack, annotate, train
+    here)."""
     scene = "train_pbr/000000"
     edits = [
         ("scene_camera.json", lambda d: d["0"].update(cam_K=[220.0, 0.0, 63.5]), "cam_K must hold 9 numbers, got 3"),
@@ -369,6 +370,16 @@ def test_inconsistent_dataset_files_are_refused_by_the_reader(trained, tmp_path)
     assert_refused(r.returncode, r.stderr, str(root / scene / "mask_visib/000002_000000.png"),
                    "size 10x10 differs from the image's 128x96")
     assert tree(root) == before and not (tmp_path / "out").exists() and not list(tmp.iterdir())
+    info_edits = [(lambda d: d["1"].update(diameter=d["1"]["diameter"] / 1000), "obj_id 1: diameter"),   # metres
+                  (lambda d: d["1"].update(diameter=float("inf")), "obj_id 1: diameter holds a non-finite"),
+                  (lambda d: d["1"].update(min_x=d["1"]["min_x"] + 10), "obj_id 1: min_x")]
+    for k, (edit, says) in enumerate(info_edits):
+        root = shutil.copytree(trained[0], tmp_path / f"info{k}")
+        edit_json(root / "models/models_info.json", edit)
+        before = tree(root)
+        r = cli("reflow6d", "pack", root, "--out", tmp_path / "out/p.npz", "--test-split", "", tmpdir=tmp)
+        assert_refused(r.returncode, r.stderr, str(root / "models/models_info.json"), says)
+        assert tree(root) == before and not (tmp_path / "out").exists()
 
 
 def test_evaluation_on_no_targets_is_refused_and_leaves_nothing(trained, tmp_path):

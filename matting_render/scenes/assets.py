@@ -33,14 +33,12 @@ def check_image(path: Path, key: str, hdr: bool = False) -> None:
 
 def check_mesh(path: Path, key: str) -> None:
     """A mesh file trimesh reads, with faces and finite vertices."""
-    import trimesh
+    from ..io import read_mesh
 
     try:
-        mesh = trimesh.load(str(path), force="mesh")
-    except Exception as e:   # trimesh raises whatever its format readers raise on a foreign file
-        raise InputError(path, f"{key}: not a readable mesh ({type(e).__name__}: {e})") from None
-    if len(getattr(mesh, "faces", ())) == 0:
-        raise InputError(path, f"{key}: a mesh without faces")
+        mesh = read_mesh(path)
+    except InputError as e:
+        raise InputError(path, f"{key}: not a readable mesh ({e.problem})") from None
     if not np.isfinite(mesh.vertices).all():
         raise InputError(path, f"{key}: NaN or infinite vertices")
 
