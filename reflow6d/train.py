@@ -84,6 +84,7 @@ class _Run:
     objects: dict | None = None   # names and models_info fingerprint stored in checkpoints (save_checkpoint)
     ema: object = None            # torch.optim.swa_utils.AveragedModel of `model` (train.ema), or None
     watch: object = None          # reflow6d.watch.Watch on rank 0: validation, best.pt, TensorBoard
+    threads_before: int | None = None   # torch intra-op threads of the run resumed from (its last.pt)
 
 
 def _dataset(data_root, obj_specs, cfg: Config, pack=None):
@@ -205,6 +206,7 @@ def _resume(run: _Run, csv_path: Path) -> int:
     if run.ema is not None and "ema_state_dict" in st:
         run.ema.load_state_dict(st["ema_state_dict"])
     start = int(st["iteration"])
+    run.threads_before = st.get("torch_threads")
     if run.rank == 0 and csv_path.is_file():  # drop rows logged after the checkpoint (a killed run's tail)
         _truncate_log(csv_path, start)
     return start
@@ -324,10 +326,11 @@ def _loop(run: _Run, start: int, end: int, log: CsvLog, progress: bool) -> dict:
             out, terms, shares = _step(run, batch, it)
             bar.update(1)
             done = it + 1
-            # the first step is logged too: each term's starting magnitude shows the balance of the losses.
+            # the schedule's first and last steps are logged too (each term's starting magnitude shows the balance
+            # of the losses); a stop or a resume adds no row, so a resumed run's log.csv is the uninterrupted one's.
             # Every rank reaches here at the same iterations (no shares under DDP): the row is a mean over ranks
             mine = None
-            if shares or done % tc.log_every == 0 or done in (total, start + 1):
+            if shares or done % tc.log_every == 0 or done in (1, tc.iterations):
                 row, mine = _log_row(run, done, out, batch, terms, t0)
                 if run.rank == 0:
                     last = row | shares
@@ -349,10 +352,13 @@ def _loop(run: _Run, start: int, end: int, log: CsvLog, progress: bool) -> dict:
 
 def _save(run: _Run, iteration: int) -> None:
     """last.pt, written by rank 0; under torchrun every rank calls it (the ranks' data streams are gathered)."""
+    import torch
+
     ranks = gather(run.stream.state())    # torchrun: each rank resumes its own shuffle and augmentation
     if run.rank == 0:
+        extra = {"torch_threads": torch.get_num_threads()} | ({"data_stream_ranks": ranks} if ranks else {})
         save_checkpoint(run.ckpt_path, run.model, run.cfg, run.obj_ids, iteration, run.optim, run.sched,
-                        run.objects, run.stream, run.ema, extra={"data_stream_ranks": ranks} if ranks else None)
+                        run.objects, run.stream, run.ema, extra=extra)
 
 
 def loss_balance(csv_path) -> dict[str, tuple[float, float]]:
@@ -424,7 +430,10 @@ def train(data_root, obj_specs, cfg: Config, out_dir, resume: bool = False, prog
         import torch.distributed as dist
 
         dist.destroy_process_group()
-    return {"iteration": final, "checkpoint": str(run.ckpt_path), "last": last}
+    import torch
+
+    return {"iteration": final, "checkpoint": str(run.ckpt_path), "last": last,
+            "threads": (run.threads_before, torch.get_num_threads()) if start else None}
 
 
 def _watch(run: _Run, out_dir: Path, start: int, pack, data_root):
@@ -465,4 +474,8 @@ def run_summary(res: dict, run_dir: Path) -> list[str]:
     lines = ["loss terms, first -> last logged iteration: "
              + ", ".join(f"{k} {a:.4g} -> {b:.4g}" for k, (a, b) in balance.items())] if balance else [
         "no iteration trained (--iterations 0): last.pt holds the initial weights, no log.csv"]
+    before, now = res.get("threads") or (None, None)
+    if before is not None and before != now:   # docs/FORMATS.md, "Resume": bit for bit needs the same count
+        lines.append(f"resumed on {now} CPU threads, trained on {before}: the run goes on equal to an uninterrupted "
+                     f"one up to float rounding (bit for bit: OMP_NUM_THREADS={before})")
     return lines + [f"wrote {res['checkpoint']} (iteration {res['iteration']})" + "".join(f", {p}" for p in files)]

@@ -328,7 +328,7 @@ def test_stop_at_then_resume_equals_the_uninterrupted_run_and_logs_gradient_shar
     from bop_fixture import write_fixture
 
     root = write_fixture(tmp_path / "ds", n_images=5)
-    sets = ["data.input_res=64", "model.head_channels=32", "train.log_every=1", "train.batch_size=2",
+    sets = ["data.input_res=64", "model.head_channels=32", "train.log_every=2", "train.batch_size=2",
             "data.n_model_points=100", "train.warmup_iters=2", "train.grad_share_every=3", "train.pnp_gt_iters=2"]
     cfg = load_config(CONFIG, sets)
     cfg.train.iterations, cfg.train.device = 6, "cpu"
@@ -337,6 +337,7 @@ def test_stop_at_then_resume_equals_the_uninterrupted_run_and_logs_gradient_shar
     assert torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)["iteration"] == 4
     train(root, ["1"], cfg, tmp_path / "stopped", resume=True, progress=False)
     rows = _same_run(tmp_path / "whole", tmp_path / "stopped")
+    assert [r["iteration"] for r in rows[1]] == ["1", "2", "3", "4", "6"]   # no row for the stop or the restart
     shares = {int(r["iteration"]): {k: float(v) for k, v in r.items() if k.startswith("gshare_") and v}
               for r in rows[0]}
     assert sorted(i for i, s in shares.items() if s) == [1, 3, 6]
@@ -348,6 +349,35 @@ def test_stop_at_then_resume_equals_the_uninterrupted_run_and_logs_gradient_shar
     row = next(csv.DictReader(open(tmp_path / "detached" / "log.csv")))
     assert float(row["gshare_rot"]) == float(row["gshare_centroid"]) == float(row["gshare_z"]) == 0.0
     assert float(row["gshare_flow"]) > 0
+
+
+def test_a_resume_on_another_thread_count_says_what_it_keeps(tmp_path):
+    """last.pt records torch's intra-op thread count; a resume on another count (bit for bit needs the same one,
+    docs/FORMATS.md "Resume") goes on and says so in one summary line; on the same count it says nothing."""
+    from bop_fixture import write_fixture
+
+    from reflow6d.train import run_summary
+
+    root = write_fixture(tmp_path / "ds", n_images=4)
+    cfg = load_config(CONFIG, ["data.input_res=64", "model.head_channels=32", "train.batch_size=2",
+                               "data.n_model_points=100", "train.warmup_iters=1"])
+    cfg.train.device = "cpu"
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        cfg.train.iterations = 1
+        train(root, ["1"], cfg, tmp_path / "run", progress=False)
+        assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["torch_threads"] == 1
+        torch.set_num_threads(2)
+        cfg.train.iterations = 2
+        res = train(root, ["1"], cfg, tmp_path / "run", resume=True, progress=False)
+        assert res["threads"] == (1, 2)
+        assert any("resumed on 2 CPU threads, trained on 1" in ln for ln in run_summary(res, tmp_path / "run"))
+        cfg.train.iterations = 3
+        res = train(root, ["1"], cfg, tmp_path / "run", resume=True, progress=False)
+        assert res["threads"] == (2, 2) and not any("threads" in ln for ln in run_summary(res, tmp_path / "run"))
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_resume_refuses_a_checkpoint_trained_with_another_config(tmp_path):
