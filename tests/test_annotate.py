@@ -22,6 +22,7 @@ import pytest
 import trimesh
 import yaml
 from click.testing import CliRunner
+from test_coco import check_coco_file
 from test_reliability import SMALL_NET, assert_refused
 
 from matting_render.cli import main
@@ -274,6 +275,7 @@ def test_bop_dataset_shards_resume_repair_and_iou_report(annotated):
     wedge = rfa["0"][1]
     assert wedge["annotate"]["repair"] == {"open_edges": 3, "faces_added": 1}
     assert wedge["annotate"]["model"] == "models/obj_000002.ply"
+    assert check_coco_file(ds, ds / "train" / "000003") == 4
 
 
 @pytest.mark.blender

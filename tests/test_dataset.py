@@ -96,6 +96,15 @@ def test_bop_json_fields_and_types(dataset):
 
 
 @pytest.mark.blender
+def test_coco_annotations_decode_to_the_visible_masks(dataset):
+    """Every split's scene_gt_coco.json: pycocotools reads it and each annotation is its mask_visib/ exactly."""
+    from test_coco import check_coco_file
+
+    _, out = dataset
+    assert all(check_coco_file(out, out / split / "000000") > 0 for split in SPLITS)
+
+
+@pytest.mark.blender
 def test_maps_agree_with_gt_info(dataset):
     _, out = dataset
     for split in SPLITS:

@@ -3,6 +3,7 @@ shell around them."""
 import numpy as np
 import pytest
 import trimesh
+from test_coco import check_coco_file
 
 from matting_render.dataset.models import centre, procedural
 from matting_render.errors import InputError
@@ -258,6 +259,7 @@ def test_tabletop_dataset_ground_truth(tabletop_dataset):
         matte = bop.read_matte(i)
         assert (matte.mask ^ mask).sum() <= 0.02 * mask.sum() + 4    # the matte is the unoccluded object
     assert (bop.read_depth_mm(inst[0]) > 0).mean() > 0.5        # the table fills most of the view
+    assert check_coco_file(tabletop_dataset, tabletop_dataset / "train_pbr" / "000000") == 4
     gt = json.loads((tabletop_dataset / "train_pbr" / "000000" / "scene_gt.json").read_text())
     assert all(len(v) == 2 for v in gt.values())
 

@@ -62,6 +62,7 @@ def rebuild(root, split: str, report: Path) -> list[dict]:
     """scene_rfa.json of every scene of `split` with records, and the report of every annotated split, from the
     records; returns the report's rows."""
     from ..io import write_json
+    from .coco import write_split_coco
     from .work import scene_json_lock
 
     with scene_json_lock(root):
@@ -69,6 +70,7 @@ def rebuild(root, split: str, report: Path) -> list[dict]:
             recs = scene_records(scene.dir)
             if recs:
                 write_scene_rfa(scene, recs)
+        write_split_coco(root, split, own_only=True)   # where the dataset has mask_visib/ and no COCO file of its own
         rows = [e["report"] for sp in bop.splits(root) for d in bop.scene_dirs(Path(root) / sp)
                 for r in scene_records(d).values() for e in r["instances"].values()]
         write_json(report, {"dataset": str(Path(root).resolve()), "summary": summarize(rows), "instances": rows})

@@ -25,6 +25,7 @@ from ..errors import InputError
 from ..maps import RENDERED
 from ..render.devices import choose_device
 from ..render.jobs import DEFAULT_WORKERS
+from .coco import write_split_coco
 from .instance_files import Passes, amodal_extent, gt_info, rfa_entry, write_maps
 from .work import (
     SCENE_ID,
@@ -209,6 +210,7 @@ def _write_scene_jsons(out, cfg: DatasetConfig) -> dict[str, int]:
         if not recs:
             continue
         bop.write_scene_jsons(scene_dir(out, split), recs)
+        write_split_coco(out, split)   # from the masks just written: boxes and segmentations for detectors
         if split == "test":
             targets = bop.derive_targets(SCENE_ID, {i: r["scene_gt"] for i, r in recs.items()},
                                          {i: r["scene_gt_info"] for i, r in recs.items()})
