@@ -24,7 +24,7 @@ from .matte.recipe import RHO_ESTIMATORS, MatteRecipe
 from .render.devices import DEVICE_CHOICES, DEVICE_HELP
 from .render.jobs import DEFAULT_WORKERS
 from .tools.composite import composite, dataset_instances, load_background, validate
-from .tools.viz import PANELS, contact_sheet
+from .tools.viz import HEADER_PX, PANELS, contact_sheet
 
 
 @click.command("patterns")
@@ -367,8 +367,9 @@ def viz_cmd(dataset, out, max_instances):
     sheet = contact_sheet(dataset, max_instances)
     out = Path(out) if out else Path(dataset) / "contact_sheet.png"
     write_png(out, sheet)
-    rows = (sheet.shape[0] + 4) // (128 + 4)
-    click.echo(f"{rows} instance rows (columns: {', '.join(PANELS)}); wrote {out}")
+    rows = (sheet.shape[0] - HEADER_PX) // (128 + 4)
+    click.echo(f"{rows} instance rows under a title row (columns: {', '.join(PANELS)}, the flow's colour key); "
+               f"wrote {out}")
 
 
 @click.command("configs")

@@ -5,7 +5,7 @@ from click.testing import CliRunner
 
 from matting_render import bop
 from matting_render.commands import viz_cmd
-from matting_render.tools.viz import PANELS, contact_sheet, crop_box, instance_panels
+from matting_render.tools.viz import HEADER_PX, PANELS, contact_sheet, crop_box, instance_panels
 
 
 def test_crop_box_is_square_padded_and_clipped():
@@ -23,8 +23,13 @@ def test_sheet_rows_and_panels(tmp_path):
     assert (rho[..., 0] == rho[..., 1]).all() and (mask > 0).any() and (mask == 0).any()
     assert len(np.unique(flow.reshape(-1, 3), axis=0)) > 20          # a colour-wheel picture, not a flat panel
     sheet = contact_sheet(root, max_instances=2, size=64)
-    assert sheet.shape == (2 * 68 - 4, 6 * 68 - 4, 3)
-    assert contact_sheet(root, size=64).shape[0] == 3 * 68 - 4
+    assert sheet.shape == (HEADER_PX + 2 * 68, 6 * 68 - 4, 3)        # a title row, then one row per instance
+    assert contact_sheet(root, size=64).shape[0] == HEADER_PX + 3 * 68
+    header = sheet[:HEADER_PX]
+    for j in range(len(PANELS)):                                      # a title over every column
+        assert (header[:, j * 68:j * 68 + 64] < 100).all(-1).sum() > 20
+    key = header[:, PANELS.index("flow") * 68:][:, :HEADER_PX]        # the flow's colour key beside its title
+    assert len(np.unique(key.reshape(-1, 3), axis=0)) > 50
 
 
 def test_command_writes_the_sheet_and_refuses_an_empty_folder(tmp_path):

@@ -98,10 +98,42 @@ def contact_sheet(dataset, max_instances: int = 24, size: int = 128) -> np.ndarr
     if not insts:
         raise InputError(dataset, "no rendered instances (SPLIT/SCENE/scene_gt.json) found")
     minfo = bop.read_models_info(dataset)
-    rows = []
+    rows = [header_row(size)]
     for inst in insts:
         panels = instance_panels(inst, bop.model_info(minfo, inst.obj_id, dataset), size)
-        gap = np.full((size, 4, 3), 255, np.uint8)
-        rows.append(np.concatenate(sum(([p, gap] for p in panels), [])[:-1], axis=1))
-    gap = np.full((4, rows[0].shape[1], 3), 255, np.uint8)
-    return np.concatenate(sum(([r, gap] for r in rows), [])[:-1], axis=0)
+        rows.append(_join(panels, axis=1))
+    return _join(rows, axis=0)
+
+
+TITLES = {"rgb": "RGB", "mask": "mask (amodal)", "mask_visib": "visible mask"}   # else the map's name
+HEADER_PX = 40
+
+
+def _join(tiles: list, axis: int) -> np.ndarray:
+    """Tiles side by side (axis 1) or stacked (axis 0) with 4-px white gaps."""
+    shape = list(tiles[0].shape)
+    shape[axis] = 4
+    gap = np.full(shape, 255, np.uint8)
+    return np.concatenate(sum(([t, gap] for t in tiles), [])[:-1], axis=axis)
+
+
+def header_row(size: int = 128) -> np.ndarray:
+    """Column titles over the panels, and the flow's colour key (direction -> hue, length -> saturation)."""
+    import cv2
+
+    from ..matte.flowviz import wheel_legend
+
+    tiles = []
+    for m in maps.PANELS:
+        tile = np.full((HEADER_PX, size, 3), 255, np.uint8)
+        title = TITLES.get(m.name, m.name)
+        x = 4
+        if m.panel == "flow":
+            key = wheel_legend(HEADER_PX - 4)
+            tile[2:2 + key.shape[0], 2:2 + key.shape[1]] = key
+            x = HEADER_PX + 2
+        width = cv2.getTextSize(title, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0]
+        scale = min(0.45, 0.45 * (size - x - 2) / max(1, width))    # long titles shrink to fit their column
+        cv2.putText(tile, title, (x, HEADER_PX // 2 + 5), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+        tiles.append(tile)
+    return _join(tiles, axis=1)
