@@ -88,7 +88,8 @@ def markdown(res: dict) -> str:
                                                                         ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD"))),
             ("ADD(-S) 0.1d float32 / bf16 run", f"{_pct(res['scores']['none']['ADD(-S) 0.1d'])} / "
                                                 f"{_pct(res['scores']['bf16']['ADD(-S) 0.1d'])}"),
-            ("colour sequence", "on" if res["color_jitter"] else "off (no kornia)"), ("smoke run", res["smoke"])]
+            ("colour sequence", "on" if res["color_jitter"] else "off (the stock recipe, or no kornia)"),
+            ("smoke run", res["smoke"])]
     return "| quantity | value |\n| --- | --- |\n" + "".join(f"| {a} | {b} |\n" for a, b in rows)
 
 

@@ -77,6 +77,9 @@ ARMS = {
     "flowmap": ("pm3 (GDRNPP's augmentation) with the flow term in fractions of the map",
                 dict(FIXED, **{"loss.flow_unit": "map"})),
     "control": ("the code before issue 11 (its lr 3e-4 single-object recipe)", CONTROL_SETS),
+    # no studied key set: what `reflow6d train --config reflow6d_cpu` does today. When it resolves to another arm's
+    # config, that arm's records are its own (twin_record), so the stock defaults are checked, not retrained
+    "stock": ("the stock config as shipped (only the schedule set)", {}),
 }
 
 
@@ -215,10 +218,31 @@ def run_folder(arm: str, h: str) -> Path:
     return out
 
 
+def twin_record(arm: str, stage: int, pack_hash: str) -> dict | None:
+    """Another arm's record at `stage` trained with exactly this arm's resolved config, as this arm's, or None."""
+    from reflow6d.train import config_changes
+
+    for r in read_ledger()["records"]:
+        if (r["arm"] in (arm, "control") or r["iterations"] != stage or r["pack"] != pack_hash
+                or record_config(r) is None):
+            continue
+        mine, theirs = resolved(arm), record_config(r)
+        if config_changes(theirs, mine) is None and config_changes(mine, theirs) is None:
+            return dict(r, arm=arm, twin_of=r["arm"])
+    return None
+
+
 def run_arm(arm: str, pack: Path, pack_hash: str, until: int, threads: int) -> None:
     h = arm_hash(arm, pack_hash)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     todo = [s for s in STAGES if s <= until and not have(arm, s, pack_hash)]
+    for stage in list(todo):
+        twin = twin_record(arm, stage, pack_hash)
+        if twin is not None:
+            add_record(twin)
+            todo.remove(stage)
+            print(f"{arm} @ {stage}: the same training config as {twin['twin_of']}: its record "
+                  f"(AR {100 * twin['AR']:.1f})", flush=True)
     if not todo:
         print(f"{arm}: in the ledger up to {until}, skipped", flush=True)
         return

@@ -43,7 +43,7 @@ class ModelConfig:
     pnp_coord2d: bool | str = "auto"  # 2D image coordinates into Patch-PnP; auto: geometric yes, refractive no
     pnp_mask: bool | str = "auto"     # the mask into Patch-PnP; auto: refractive yes (ReFlow6D), geometric no
     n_regions: int = 64            # surface regions (farthest-point samples): head classes and training targets
-    pnp_flow: str = "raw"          # flow into Patch-PnP: raw (map pixels) | tanh (bounded, scale-free: tanh(8f / map))
+    pnp_flow: str = "tanh"         # flow into Patch-PnP: tanh (bounded, scale-free: tanh(8f / map)) | raw (map pixels)
     pnp_init: str = "torch"        # Patch-PnP init: torch (PyTorch's default) | gdrn (normal 0.001, FCs r / t 0.01)
     pnp_detach: bool = False       # stop the pose losses' gradient at Patch-PnP's input (maps learn from their own)
 
@@ -60,8 +60,8 @@ class DataConfig:
     dzi_shift: float = 0.25       # centre += dzi_shift U(-1, 1) * (w, h)
     bbox_type: str = "amodal_clip"  # training box: amodal bbox_obj clipped to the image | amodal | visib
     min_visib: float = 0.3        # GDRNPP FILTER_VISIB_THR: instances with visib_fract <= this are skipped
-    color_jitter: float = 0.8     # probability of GDRNPP's colour sequence (COLOR_AUG_PROB)
-    bg_replace: float = 0.5       # probability of replacing the background through the GT matte
+    color_jitter: float = 0.0     # probability of GDRNPP's colour sequence (COLOR_AUG_PROB 0.8); 0: the authors'
+    bg_replace: float = 0.0       # probability of replacing the background through the GT matte; 0: the authors'
     bg_folder: str = ""           # photos for backgrounds; empty = procedural
     bg_bank: int = 512            # training backgrounds drawn from a bank of this many (8 orientations each); 0: fresh
     n_model_points: int = 3000
@@ -82,7 +82,7 @@ class LossConfig:
     z: float = 1.0            # L1 on SITE dz
     composite: float = 1.0
     no_composite: bool = False  # ablation switch: drop the compositing loss
-    flow_unit: str = "px"     # the flow term's unit: px (output-map pixels) | map (fractions of the map side)
+    flow_unit: str = "map"    # the flow term's unit: map (fractions of the map side) | px (output-map pixels)
     max_sym_disc_step: float = 0.01  # bop_toolkit's: the farthest vertex moves <= 0.01 d per step (1.14 deg)
 
 
@@ -272,16 +272,26 @@ def config_from_dict(d, path="config", cross_checks: bool = True) -> Config:
     return cfg
 
 
-# model keys that change what a trained network computes, at the value checkpoints from before the key behaved as
-BEFORE_KEYS_EXISTED = {"pnp_flow": "raw"}
+# keys whose default changed after checkpoints without them were written, at the value those runs behaved as:
+# the network's input (model.pnp_flow) and the training loss (loss.flow_unit, which a resume continues)
+BEFORE_KEYS_EXISTED = {"model": {"pnp_flow": "raw"}, "loss": {"flow_unit": "px"}}
+
+
+def with_keys_before(d: dict) -> dict:
+    """A checkpoint's config mapping with BEFORE_KEYS_EXISTED filled in where it lacks them."""
+    out = dict(d)
+    for name, keys in BEFORE_KEYS_EXISTED.items():
+        if isinstance(out.get(name), dict):
+            out[name] = {**keys, **out[name]}
+    return out
 
 
 def config_from_checkpoint(d, path) -> Config:
     """The config stored in a checkpoint (per-key checks only: it was trained already). Checkpoints from before
     n_regions was declared once also hold data.n_regions: dropped when it equals model.n_regions; loss keys
     that training alone reads and that were renamed since (loss.sym_step_deg) are dropped."""
-    if isinstance(d, dict) and isinstance(d.get("model"), dict):   # keys added since, as the network then was
-        d = dict(d, model={**BEFORE_KEYS_EXISTED, **d["model"]})
+    if isinstance(d, dict):   # keys added since, as the run then was
+        d = with_keys_before(d)
     if isinstance(d, dict) and isinstance(d.get("loss"), dict) and "sym_step_deg" in d["loss"]:
         d = dict(d, loss={k: v for k, v in d["loss"].items() if k != "sym_step_deg"})
     if isinstance(d, dict) and isinstance(d.get("data"), dict) and "n_regions" in d["data"]:

@@ -446,12 +446,16 @@ class ReFlow6D(nn.Module):
                 if coord is None:
                     raise ValueError("this Patch-PnP input has the crop's 2D coordinate maps (coord)")
                 x = coord.to(out["mask"].dtype)
-            elif name == "flow" and self.cfg.pnp_flow == "tanh":   # bounded and in fractions of the crop
-                x = torch.tanh(src["flow"] / (PNP_FLOW_SCALE * self.map_res))
+            elif name == "flow":
+                x = self.pnp_flow_input(src["flow"])
             else:
                 x = src[name]
             parts.append(x.detach() if self.cfg.pnp_detach else x)
         return torch.cat(parts, dim=1)
+
+    def pnp_flow_input(self, flow):
+        """The flow as Patch-PnP reads it: model.pnp_flow tanh, bounded and in fractions of the crop; raw, pixels."""
+        return torch.tanh(flow / (PNP_FLOW_SCALE * self.map_res)) if self.cfg.pnp_flow == "tanh" else flow
 
     def forward(self, img, coord=None, obj_index=None, pnp_maps=None):
         out = self.split_head(self.head(self.backbone(img)), obj_index)

@@ -191,7 +191,9 @@ def _resume(run: _Run, csv_path: Path) -> int:
     except RuntimeError:
         raise InputError(run.ckpt_path, "its network differs from this config's (head, input size, objects): "
                                         "resume with the run's config.yaml, or use another --out") from None
-    changed = config_changes(st.get("config", {}), run.cfg.to_dict())
+    from .config import with_keys_before
+
+    changed = config_changes(with_keys_before(st.get("config", {})), run.cfg.to_dict())
     if changed:
         raise InputError(run.ckpt_path, f"was trained with {changed[0]}, this config has {changed[1]}: resume "
                                         "with the run's config.yaml, or use another --out")

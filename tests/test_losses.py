@@ -164,6 +164,7 @@ def test_flow_unit_map_is_the_pixel_term_over_the_map_side():
     net = ReFlow6D(ModelConfig(head_channels=32), 64)
     b = _batch(B=2, n=16)
     out = net(torch.randn(2, 3, 64, 64))
-    px = compute_losses(out, b, LossConfig(), _ctx(), 1000.0)["flow"]
-    per_map = compute_losses(out, b, dataclasses.replace(LossConfig(), flow_unit="map"), _ctx(), 1000.0)["flow"]
+    assert LossConfig().flow_unit == "map"          # the default since the learner-recipe study
+    px = compute_losses(out, b, dataclasses.replace(LossConfig(), flow_unit="px"), _ctx(), 1000.0)["flow"]
+    per_map = compute_losses(out, b, LossConfig(), _ctx(), 1000.0)["flow"]
     assert float(px) > 0 and abs(float(per_map) * 16 - float(px)) < 1e-6 * float(px) + 1e-9

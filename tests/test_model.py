@@ -203,8 +203,10 @@ def test_ablation_layouts_of_head_outputs_and_pnp_input(kw, head, pnp):
     i = 0
     for name, c in pnp:
         part = seen[0][:, i:i + c]
-        if name in ("flow", "rho", "mask"):
+        if name in ("rho", "mask"):
             assert torch.equal(part, out[name]), name
+        elif name == "flow":                           # bounded as it enters (model.pnp_flow: tanh by default)
+            assert torch.equal(part, net.pnp_flow_input(out["flow"])), name
         elif name == "coord2d":
             assert torch.equal(part, coord)
         i += c
@@ -353,7 +355,8 @@ def test_tanh_flow_reaches_pnp_bounded_and_in_fractions_of_the_crop():
     from reflow6d.model import PNP_FLOW_SCALE
 
     out = _maps()
-    raw, tanh = _net(), _net(pnp_flow="tanh")
+    assert ModelConfig().pnp_flow == "tanh"          # the default since the learner-recipe study
+    raw, tanh = _net(pnp_flow="raw"), _net()
     flow_at = [i for i, (n, _) in enumerate(raw.pnp_layout) if n == "flow"][0]
     start = sum(c for _, c in raw.pnp_layout[:flow_at])
     x_raw, x_tanh = raw.pnp_input(out)[:, start:start + 2], tanh.pnp_input(out)[:, start:start + 2]
@@ -393,7 +396,7 @@ def test_gt_maps_replace_the_predicted_ones_in_the_pnp_input():
     assert torch.equal(onehot.sum(1), (labels > 0).float())            # background: no region
     fg = labels > 0
     assert torch.equal(onehot.argmax(1)[fg], labels[fg] - 1)
-    assert torch.equal(x[:, 64:66], batch["flow"]) and torch.equal(x[:, 66:67], batch["rho"])
+    assert torch.equal(x[:, 64:66], net.pnp_flow_input(batch["flow"])) and torch.equal(x[:, 66:67], batch["rho"])
     assert torch.equal(x[:, 67:68], batch["mask"])
 
 

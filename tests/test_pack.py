@@ -137,7 +137,7 @@ def _learner(args, **kw):
 @pytest.mark.slow
 def test_train_and_evaluate_from_a_pack_without_the_rendering_stack(dataset, packed, tmp_path):
     run, ev = tmp_path / "run", tmp_path / "eval"
-    r = _learner(["train", "--data", str(packed), "--out", str(run)], timeout=300)
+    r = _learner(["train", "--data", str(packed), "--out", str(run), "--set", "data.color_jitter=0.8"], timeout=300)
     assert r.returncode == 2 and r.stderr.strip() == (
         "error: data.color_jitter: 0.8: GDRNPP's colour sequence needs kornia, which does not import here; "
         "install it or set data.color_jitter=0")

@@ -15,6 +15,7 @@ model:
   pnp_coord2d: auto         # 2D image coordinates into Patch-PnP; auto: geometric yes (GDRNPP), refractive no
   pnp_mask: auto            # the mask into Patch-PnP; auto: refractive yes (ReFlow6D), geometric no (GDRNPP)
   n_regions: 64             # surface regions: head classes and the data loader's region targets
+  pnp_flow: tanh            # flow into Patch-PnP bounded: tanh(flow / (map / 8)); raw: output-map pixels
 data:
   split: train_pbr
   input_res: 256            # maps are input_res / 4
@@ -23,8 +24,8 @@ data:
   dzi_shift: 0.25
   bbox_type: amodal_clip    # training crops: amodal bbox_obj clipped to the image (GDRNPP); amodal | visib
   min_visib: 0.3            # GDRNPP FILTER_VISIB_THR: instances with visib_fract <= 0.3 are skipped
-  color_jitter: 0.8         # probability of GDRNPP's colour sequence (kornia ops; docs/FORMATS.md)
-  bg_replace: 0.5           # probability of a new background composited through the GT matte
+  color_jitter: 0.0         # GDRNPP's colour sequence (p 0.8 there; kornia ops); 0: the authors' (docs/ACCURACY.md)
+  bg_replace: 0.0           # a new background through the GT matte (GDRNPP: 0.5); 0: the authors' (docs/ACCURACY.md)
   bg_folder: ""             # folder of photos; empty = procedural backgrounds
   n_model_points: 3000
   cache: false
@@ -33,6 +34,7 @@ data:
 loss:
   mask: 1.0
   flow: 1.0
+  flow_unit: map            # the flow term in fractions of the map side (px: output-map pixels; docs/ACCURACY.md)
   rho: 1.0
   region: 1.0
   xyz: 1.0                  # geometric baseline only
