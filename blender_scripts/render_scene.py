@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import bcommon as bc  # noqa: E402
+import blooks  # noqa: E402
 import bpy  # noqa: E402
 import bscreen  # noqa: E402
 import numpy as np  # noqa: E402
@@ -135,35 +136,37 @@ def show_tabletop(scene, img: SceneImage, cache):
     table = bc.mesh_object(scene, "table", V, np.array([[0, 1, 2], [0, 2, 3]]))
     table.matrix_world = bc.pose_matrix(tab.R, tab.t)
     table.pass_index = TABLE_INDEX
-    bc.set_material(table, table_material(tab))
+    bc.set_material(table, blooks.look_material("table", tab.table_look) if tab.table_look else table_material(tab))
     walls = add_walls(scene, tab) if tab.walls else []
+    floor = [blooks.add_floor(scene, tab, TABLE_INDEX)] if tab.floor else []
     set_sky(scene, tab)
     lights = [area_light(scene, tab, i, L) for i, L in enumerate(tab.area_lights)]
-    return [table] + walls + lights
+    return [table] + walls + floor + lights
 
 
 def add_walls(scene, tab):
     """Walls along the table's edges, as high as the table is half wide, facing its centre: only those the camera
-    stands inside of (a wall between the camera and the table would hide it)."""
+    stands inside of (a wall between the camera and the table would hide it). Each is a quad in its own plane
+    (x along it, y up), so that a look's photo lies on the wall."""
     h = tab.half_mm
     R, t = np.asarray(tab.R, np.float64), np.asarray(tab.t, np.float64)
     eye = -R.T @ t                                    # the camera in the table frame
     walls = []
-    mat = pbr_material("wall", tab.wall_color, 0.8)
+    mat = blooks.look_material("wall", tab.wall_look) if tab.wall_look else pbr_material("wall", tab.wall_color, 0.8)
+    V = np.array([[-h, 0.0, 0.0], [h, 0.0, 0.0], [h, h, 0.0], [-h, h, 0.0]])   # half its width, its height
     for axis in (0, 1):
         for sign in (-1.0, 1.0):
             if sign * eye[axis] >= h:
                 continue
-            a, b = np.eye(3)[1 - axis] * h, np.array([0.0, 0.0, h])   # half its width, its height
-            c = np.eye(3)[axis] * sign * h                                # the middle of its foot
-            V = np.array([c - a, c + a, c + a + b, c - a + b])
-            F = np.array([[0, 1, 2], [0, 2, 3]])
-            n = np.cross(V[1] - V[0], V[2] - V[0])
-            if np.dot(n, -c) < 0:                     # face the table's centre
-                F = F[:, ::-1]
-            wall = bc.mesh_object(scene, f"wall_{len(walls)}", V, F)
-            wall.matrix_world = bc.pose_matrix(tab.R, tab.t)
+            c = np.eye(3)[axis] * sign * h            # the middle of its foot
+            along, up = np.eye(3)[1 - axis], np.array([0.0, 0.0, 1.0])
+            if np.dot(np.cross(along, up), -c) < 0:   # its front (the quad's normal) faces the table's centre
+                along = -along
+            R_wall = np.stack([along, up, np.cross(along, up)], 1)     # wall frame -> table frame
+            wall = bc.mesh_object(scene, f"wall_{len(walls)}", V, np.array([[0, 1, 2], [0, 2, 3]]))
+            wall.matrix_world = bc.pose_matrix(R @ R_wall, R @ c + t)
             wall.pass_index = TABLE_INDEX
+            wall.visible_shadow = False               # a room's walls, not a box that shades the table from the sun
             bc.set_material(wall, mat)
             walls.append(wall)
     return walls

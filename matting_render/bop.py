@@ -222,11 +222,12 @@ def resolve_object(spec, obj_ids, names: dict[int, str], where) -> int:
 
 
 def object_iors(root) -> dict[int, float]:
-    """obj_id -> ior from models/objects.yaml, for the objects that give one ({} without the file)."""
+    """obj_id -> ior from models/objects.yaml, for the objects that give one number ({} without the file; a
+    [min, max] range, which render drew per instance into scene_rfa.json, gives none)."""
     p, data = _objects_yaml(root)
     out = {}
     for k, v in data.items():
-        if isinstance(v, dict) and v.get("ior") is not None:
+        if isinstance(v, dict) and v.get("ior") is not None and not isinstance(v["ior"], list):   # a list: a range
             try:
                 out[int(k)] = float(v["ior"])
             except (TypeError, ValueError):

@@ -73,7 +73,9 @@ class SceneConfig:
     sky_strength: tuple[float, float] = (0.01, 0.04)    # tabletop: Cycles' physical sky (its sun is bright)
     sun_elevation_deg: tuple[float, float] = (15.0, 75.0)
     area_lights: tuple[int, int] = (1, 2)
-    walls: bool = False                                 # tabletop: one-sided walls along the table's edges
+    walls: bool = True                                  # tabletop: one-sided walls along the table's edges
+    floor: bool = True                                  # tabletop: a floor under the table, to the horizon
+    textures: str = "bank"                              # tabletop: bank (package photos and procedural) | plain
     table_textures_dir: str | None = None               # tabletop: photos for the table top (else procedural)
     distractors_dir: str | None = None                  # tabletop: distractor meshes (mm; else boxes, cylinders)
     hdri_dir: str | None = None                         # tabletop: environment maps (.hdr/.exr; else the sky)
@@ -82,7 +84,7 @@ class SceneConfig:
 
 @dataclass(frozen=True)
 class RenderConfig:
-    ior: float = 1.5
+    ior: float | tuple[float, float] = 1.5    # one IOR, or [min, max]: each glass instance draws its own
     backgrounds: str = "procedural"           # procedural | dir
     backgrounds_dir: str | None = None        # photos (jpg/png) when backgrounds == dir
     rgb_samples: int = 64
@@ -219,6 +221,8 @@ def _parse_scene(P: Path, data) -> SceneConfig:
         "sun_elevation_deg": lambda w, v: number_range(P, w, v, float, 0.0),
         "area_lights": lambda w, v: number_range(P, w, v, int, 0),
         "walls": lambda w, v: boolean(P, w, v),
+        "floor": lambda w, v: boolean(P, w, v),
+        "textures": lambda w, v: choice(P, w, v, ("bank", "plain")),
         **{key: lambda w, v: None if v is None else string(P, w, v, nonempty=True) for key in ASSET_FOLDERS},
         "hdri_strength": lambda w, v: number_range(P, w, v, float, 0.0)})
     for key, suffixes in ASSET_FOLDERS.items():   # folders resolved against the config's, each with a usable file
@@ -255,7 +259,8 @@ def _parse_render(P: Path, data) -> RenderConfig:
         "code_subpixel": lambda w, v: number(P, w, v, int, 1, 16),
         "code_margin": lambda w, v: number(P, w, v, int, 0)})
     render = section(P, "render", {k: v for k, v in data.items() if k not in recipe_keys}, RenderConfig, {
-        "ior": lambda w, v: number(P, w, v, float, 1.0),
+        "ior": lambda w, v: number_range(P, w, v, float, 1.0) if isinstance(v, (list, tuple)) else number(
+            P, w, v, float, 1.0),
         "backgrounds": lambda w, v: choice(P, w, v, ("procedural", "dir")),
         "rgb_samples": lambda w, v: number(P, w, v, int, 1),
         "denoise": lambda w, v: boolean(P, w, v),

@@ -141,6 +141,7 @@ def test_tabletop_asset_folders_resolve_and_must_hold_files(tmp_path):
 def test_resume_accepts_keys_added_later_at_their_defaults(tmp_path):
     """A dataset rendered before scene.walls / scene.hdri_strength existed resumes; one whose fingerprint holds
     another value for a key is refused, naming the config."""
+    import dataclasses
     import json
 
     from matting_render.dataset.writer import _check, _start
@@ -151,12 +152,15 @@ def test_resume_accepts_keys_added_later_at_their_defaults(tmp_path):
     _start(cfg, out, _check(cfg, out), alone=True)
     fp_path = out / "render_config.json"
     fp = json.loads(fp_path.read_text())
-    for key in ("walls", "hdri_strength"):
+    for key in ("walls", "hdri_strength", "floor", "textures"):
         del fp["scene"][key]
     fp_path.write_text(json.dumps(fp))
-    _check(cfg, out)                              # an older dataset: accepted
-    fp["scene"]["walls"] = True
-    fp_path.write_text(json.dumps(fp))
+    _check(cfg, out)              # an older screen dataset: accepted (the tabletop-only keys do not count)
+    fp["scene"]["kind"] = "tabletop"
+    cfg = dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, kind="tabletop"))
+    fp_path.write_text(json.dumps(dict(fp, scene=dict(fp["scene"], walls=True, floor=True, textures="bank"))))
+    _check(cfg, out)              # a tabletop dataset without hdri_strength (added later, its default unchanged)
+    fp_path.write_text(json.dumps(fp))     # walls, floor, textures missing: before the room (none of them)
     with pytest.raises(InputError, match="holds a dataset rendered with another config") as e:
         _check(cfg, out)                          # with or without --resume
     assert "demo.yaml" in str(e.value)

@@ -30,6 +30,7 @@ def tiny_config(tmp: Path) -> Path:
     data["splits"] = {"train_pbr": {"views": 2, "seed": 1}, "test": {"views": 2, "seed": 2}}
     # rho noise would dominate the validate PSNR and the Mitsuba rho comparison
     data["render"].update(rgb_samples=8, rho_samples=1024)
+    data["render"]["ior"] = [1.45, 1.60]   # each instance draws its glass: the crosscheck reads it per instance
     p = tmp / "tiny.yaml"
     p.write_text(yaml.safe_dump(data))
     return p
@@ -64,6 +65,9 @@ def test_bop_json_fields_and_types(dataset):
     assert cam == {"cx": 63.5, "cy": 47.5, "depth_scale": 0.1, "fx": 120.0, "fy": 120.0, "height": 96, "width": 128}
     info = json.loads((out / "models" / "models_info.json").read_text())
     assert set(info) == {"1", "2"}
+    assert all(o["ior"] == [1.45, 1.60] for o in yaml.safe_load((out / "models" / "objects.yaml").read_text())
+               .values())
+    iors = []
     for split in SPLITS:
         d = out / split / "000000"
         gt = json.loads((d / "scene_gt.json").read_text())
@@ -86,10 +90,12 @@ def test_bop_json_fields_and_types(dataset):
                 assert all(isinstance(i[k], int) for k in ("px_count_all", "px_count_valid", "px_count_visib"))
                 assert isinstance(i["visib_fract"], float) and 0 <= i["visib_fract"] <= 1
                 assert {"obj_id", "screen_depth_mm", "ior", "code", "renderer", "valid_px"} <= set(r)
-                assert r["obj_id"] == g["obj_id"] and r["ior"] == 1.5
+                assert r["obj_id"] == g["obj_id"] and 1.45 <= r["ior"] <= 1.60
+                iors.append(r["ior"])
                 assert r["screen_depth_mm"] > g["cam_t_m2c"][2]
                 assert r["code"]["subpixel"] == 4 and r["renderer"]["engine"] == "CYCLES"
                 assert r["renderer"]["device"] == "cpu"     # --device, recorded per instance
+    assert len(set(iors)) == len(iors) >= 4          # drawn per instance
     targets = json.loads((out / "test_targets_bop19.json").read_text())
     assert {t["im_id"] for t in targets} == {0, 1}
     assert all(set(t) == {"im_id", "obj_id", "inst_count", "scene_id"} for t in targets)
@@ -232,14 +238,22 @@ def test_scene_json_rebuild_waits_for_a_shard_holding_the_lock(tmp_path):
     from matting_render.config import load_config
     from matting_render.dataset.work import Task, part_path, scene_json_lock
     from matting_render.dataset.writer import write_scene_jsons
-    from matting_render.io import write_json
+    from matting_render.io import write_json, write_png
 
     cfg = load_config(REPO / "configs" / "datasets" / "demo.yaml")
+    write_json(tmp_path / "camera.json", {"width": 8, "height": 6})
+    write_json(tmp_path / "models" / "models_info.json", {"1": {"diameter": 10.0}})
 
-    def record(im_id):
+    def record(im_id):      # an image as a shard leaves it: its masks, then its record
+        mask = np.zeros((6, 8), np.uint8)
+        mask[1:4, 2:5] = 255
+        for kind in ("mask", "mask_visib"):
+            write_png(tmp_path / "test" / "000000" / kind / f"{im_id:06d}_000000.png", mask, rgb=False)
         write_json(part_path(tmp_path, Task("test", im_id)), {
-            "im_id": im_id, "scene_gt": [{"obj_id": 1}], "scene_gt_info": [{"visib_fract": 1.0}],
-            "scene_camera": {"cam_K": [1.0] * 9}, "scene_rfa": [{}]})
+            "im_id": im_id, "scene_gt": [{"obj_id": 1, "cam_R_m2c": np.eye(3).ravel().tolist(),
+                                          "cam_t_m2c": [0.0, 0.0, 100.0]}],
+            "scene_gt_info": [{"visib_fract": 1.0}], "scene_rfa": [{}],
+            "scene_camera": {"cam_K": [10.0, 0.0, 4.0, 0.0, 10.0, 3.0, 0.0, 0.0, 1.0]}})
 
     record(0)
     with scene_json_lock(tmp_path):
@@ -251,8 +265,11 @@ def test_scene_json_rebuild_waits_for_a_shard_holding_the_lock(tmp_path):
     waiting.join(10)
     assert not waiting.is_alive()
     assert set(json.loads((tmp_path / "test" / "000000" / "scene_gt.json").read_text())) == {"0", "1"}
+    coco = json.loads((tmp_path / "test" / "000000" / "scene_gt_coco.json").read_text())
+    assert [a["image_id"] for a in coco["annotations"]] == [0, 1]
     assert [t["im_id"] for t in json.loads((tmp_path / "test_targets_bop19.json").read_text())] == [0, 1]
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "test", "test_targets_bop19.json"]   # filelock's
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "camera.json", "models", "test",
+                                                          "test_targets_bop19.json"]   # filelock's
 
 
 @pytest.mark.parametrize("edit,needle", [

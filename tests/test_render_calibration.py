@@ -36,23 +36,25 @@ def sphere_ply(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def renders(sphere_ply, tmp_path_factory):
-    """Two views in one Blender process: square pixels with an off-centre principal point, and fx != fy."""
+    """Views in one Blender process: square pixels with an off-centre principal point, fx != fy, and the square
+    camera at the ends of a glass IOR range (render.ior: [1.45, 1.60])."""
     root = tmp_path_factory.mktemp("frames")
-    Ks = {"square": [[100.0, 0, 47.3], [0, 100.0, 35.8], [0, 0, 1]],
-          "aspect": [[110.0, 0, 44.6], [0, 95.0, 37.1], [0, 0, 1]]}
+    square = [[100.0, 0, 47.3], [0, 100.0, 35.8], [0, 0, 1]]
+    Ks = {"square": (square, 1.5), "aspect": ([[110.0, 0, 44.6], [0, 95.0, 37.1], [0, 0, 1]], 1.5),
+          "ior1.45": (square, 1.45), "ior1.60": (square, 1.60)}
     views = [MatteView(mesh_path=str(sphere_ply), R=np.eye(3).tolist(), t=CENTER, K=K, width=W, height=H,
-                       out_dir=str(root / name), screen_depth=SCREEN, recipe=MatteRecipe(rho_samples=64))
-             for name, K in Ks.items()]
+                       out_dir=str(root / name), screen_depth=SCREEN, recipe=MatteRecipe(rho_samples=64), ior=ior)
+             for name, (K, ior) in Ks.items()]
     info = render_calibration(views)
-    return {name: (K, root / name, i) for (name, K), i in zip(Ks.items(), info, strict=True)}
+    return {name: (K, root / name, i, ior) for (name, (K, ior)), i in zip(Ks.items(), info, strict=True)}
 
 
 @pytest.mark.blender
-@pytest.mark.parametrize("name", ["square", "aspect"])
+@pytest.mark.parametrize("name", ["square", "aspect", "ior1.45", "ior1.60"])
 def test_sphere_matte_matches_exact_refraction(renders, name):
-    K, folder, info = renders[name]
+    K, folder, info, ior = renders[name]
     matte = decode_folder(folder)
-    flow, valid, mask = sphere_refraction(K, W, H, CENTER, RADIUS, 1.5, SCREEN)
+    flow, valid, mask = sphere_refraction(K, W, H, CENTER, RADIUS, ior, SCREEN)
     # Silhouette: the camera reproduces K (principal point and aspect included) to the pixel.
     assert (matte.mask ^ mask).sum() <= 2
     # Outside the object the matte is known: zero flow, rho 1.
@@ -66,7 +68,7 @@ def test_sphere_matte_matches_exact_refraction(renders, name):
     assert rho.min() > 0 and rho.max() <= 1
     # rho against the exact sum over all Fresnel branches, away from the silhouette's polygonal rim.
     cs = CodeSpace(W, H, 4, 64)
-    exact = sphere_rho(K, W, H, CENTER, RADIUS, 1.5, SCREEN, (cs.extent("x"), cs.extent("y")))
+    exact = sphere_rho(K, W, H, CENTER, RADIUS, ior, SCREEN, (cs.extent("x"), cs.extent("y")))
     inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & matte.mask
     rho_err = (matte.rho - exact)[inner]
     assert abs(rho_err.mean()) <= 0.01, "no bias"
@@ -75,7 +77,7 @@ def test_sphere_matte_matches_exact_refraction(renders, name):
 
 @pytest.mark.blender
 def test_render_writes_manifest_and_only_the_roi(renders):
-    K, folder, info = renders["square"]
+    K, folder, info, _ = renders["square"]
     man = json.loads((folder / "manifest.json").read_text())
     x0, y0, x1, y1 = man["roi"]
     assert 0 < x0 < x1 < W and 0 < y0 < y1 < H, "the object's region, not the full frame"

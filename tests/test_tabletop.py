@@ -1,5 +1,7 @@
 """Tabletop scenes (issue 14, in progress): bodies dropped on a table by Blender's rigid-body world, cameras on a
 shell around them."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -208,6 +210,51 @@ def test_tabletop_assets_photo_table_environment_map_mesh_distractor_and_walls(t
     expect = render_depth(mesh_arrays(distractor_mesh(torus)), torus.R, torus.t, K, W, H) > 0
     assert expect.sum() > 100 and ((idx == 1000) ^ expect).sum() <= 0.03 * expect.sum() + 4
     assert (raw[True]["index"] == 0).sum() == 0 and (raw[True]["index"] == 1000).sum() == (idx == 1000).sum()
+
+
+@pytest.mark.blender
+def test_room_surroundings_leave_no_ray_in_the_void(tmp_path):
+    """A floor to the horizon and the bank's looks (scenes/textures.py) on table, walls and floor: every ray that
+    hits nothing points above the table's horizon (the physical sky's lower half renders black: before the floor,
+    a low camera saw it beyond the table), and the textured surfaces are not flat."""
+    import dataclasses
+
+    from matting_render.render.jobs import SceneImage, run_blender_script
+    from matting_render.scenes.records import AreaLight, Tabletop
+    from matting_render.scenes.textures import HELD_OUT, PROCEDURAL, bank_photos, draw_texture
+
+    photos = bank_photos()
+    assert photos and not any(Path(p).stem in HELD_OUT for p in photos)
+    rng = np.random.default_rng(3)
+    looks = [draw_texture(rng, photos) for _ in range(40)]
+    assert {lk["kind"] for lk in looks} > {"photo"} and all(Path(lk["path"]).is_file()
+                                                            for lk in looks if lk["kind"] == "photo")
+    assert draw_texture(np.random.default_rng(3), photos) == looks[0]           # seeded
+    photo = next(lk for lk in looks if lk["kind"] == "photo")
+    kinds = {lk["kind"]: lk for lk in looks if lk["kind"] != "photo"}
+    assert set(kinds) == set(PROCEDURAL)        # every procedural kind builds in Blender (walls, floor, table)
+    W, H, K = 160, 120, [[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]]
+    R_ct, t_ct = camera_on_shell([0.0, 0.0, 30.0], 700.0, -90.0, 12.0)
+    for n, walls in enumerate((False, True, True, True)):
+        wall_look, floor_look = kinds[PROCEDURAL[2 * n % 6]], kinds[PROCEDURAL[(2 * n + 1) % 6]]
+        table = Tabletop(R=R_ct.tolist(), t=t_ct.tolist(), half_mm=300.0, colors=[[0.5] * 3, [0.5] * 3],
+                         roughness=0.5, texture_cells_per_m=20.0, sun_elevation_deg=40.0, sun_azimuth_deg=30.0,
+                         sky_strength=0.03, area_lights=[AreaLight([200.0, -300.0, 600.0], 300.0, 80.0, [1, 1, 1])],
+                         walls=walls, floor=True, table_look=photo if n < 2 else kinds[PROCEDURAL[n]],
+                         wall_look=wall_look, floor_look=floor_look)
+        img = SceneImage(out_dir=str(tmp_path / f"img{n}"), K=K, width=W, height=H, screen_depth=0.0,
+                         background="", world_color=[0, 0, 0], world_strength=0.0, rgb_samples=4, denoise=False,
+                         objects=[], tabletop=table)
+        run_blender_script("render_scene.py", {"images": [dataclasses.asdict(img)]})
+        raw = np.load(tmp_path / f"img{n}" / "raw.npz")
+        v, u = np.mgrid[0:H, 0:W]
+        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(np.array(K)).T @ R_ct   # table frame
+        up = rays[..., 2] / np.linalg.norm(rays, axis=-1)
+        nothing = raw["index"] == 0
+        assert not (nothing & (up < -0.01)).any()          # below the horizon, every ray hits the room
+        assert (raw["index"] == 2000).mean() > 0.5 and np.isfinite(raw["rgb"]).all()
+        room = raw["rgb"][raw["index"] == 2000]
+        assert room.std(0).mean() > 0.02 and (room.max(-1) > 0.02).mean() > 0.9
 
 
 @pytest.fixture(scope="module")

@@ -83,6 +83,8 @@ def options_with_overrides(opts: Options, overrides) -> Options:
             current = {**dataclasses.asdict(opts.recipe), "crease_deg": opts.crease_deg}
             current.update({} if opts.ior is None else {"ior": opts.ior}, **{name: value})
             r = parse_render_section(label, current)
+            if isinstance(r.ior, tuple):   # annotate keeps the dataset's poses: one IOR per object, not a draw
+                raise InputError(label, f"{key}: annotate takes one IOR (a number), not a range")
             opts = dataclasses.replace(opts, recipe=r.matte, crease_deg=r.crease_deg,
                                        ior=r.ior if "ior" in current else None)
         else:

@@ -32,7 +32,7 @@ class Model:
     name: str
     mesh: object                  # trimesh.Trimesh, mm, centred on its bbox centre
     source: str                   # "procedural:bottle(variant 1)" or the CAD path
-    ior: float
+    ior: float | tuple            # one IOR, or render.ior's [min, max] that each instance draws from
     symmetries_continuous: list
     symmetries_discrete: list
 
@@ -276,8 +276,9 @@ def build_models(cfg: DatasetConfig) -> list[Model]:
         if not o.file:   # smooth by design (rounded profiles): trimesh's normals, split only at real creases
             normals = mesh.vertex_normals
         mesh = shaded(mesh, normals, cfg.render.crease_deg, source if o.file else None)
-        out.append(Model(i + 1, o.name, mesh, source, float(ior),
-                         continuous, [list(map(float, s)) for s in o.symmetries_discrete]))
+        ior = tuple(map(float, ior)) if isinstance(ior, tuple) else float(ior)   # a range: drawn per instance
+        out.append(Model(i + 1, o.name, mesh, source, ior, continuous,
+                         [list(map(float, s)) for s in o.symmetries_discrete]))
     return out
 
 
@@ -322,5 +323,6 @@ def write_models(cfg: DatasetConfig, out_dir, models: list[Model] | None = None)
 
     models = build_models(cfg) if models is None else models
     bop.write_models(out_dir, {m.obj_id: m.mesh for m in models}, {m.obj_id: model_info(m) for m in models},
-                     {m.obj_id: {"name": m.name, "source": m.source, "ior": m.ior} for m in models})
+                     {m.obj_id: {"name": m.name, "source": m.source,
+                                 "ior": list(m.ior) if isinstance(m.ior, tuple) else m.ior} for m in models})
     return models

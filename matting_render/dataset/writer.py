@@ -45,8 +45,10 @@ from .work import (
     writer_claim,
 )
 
-
 # -------------------------------------------------------------------------------------------- rendering
+IOR_STREAM = 1729   # the per-instance IOR draws' stream (render.ior a range)
+
+
 class Renderer:
     """Renders chunks of images of one dataset folder; thread-safe (all state per call)."""
 
@@ -71,8 +73,18 @@ class Renderer:
             group = [t for t in tasks if t.split == split]
             found = sampler(self.cfg, models, self.cfg.splits[split].seed,
                                      [(t.im_id, work[t]) for t in group], threads=self.threads)
+            for t, s in zip(group, found, strict=True):
+                self.draw_iors(s, self.cfg.splits[split].seed, t.im_id)
             scenes.update(zip(group, found, strict=True))
         return scenes
+
+    def draw_iors(self, s, split_seed: int, im_id: int) -> None:
+        """Each glass instance's IOR: its object's, or a draw from render.ior's [min, max] on a stream of its own
+        (seeded by the split and the image, so the scene samplers' draws stay as they were)."""
+        rng = np.random.default_rng([int(split_seed), int(im_id), IOR_STREAM])
+        for inst in s.instances:
+            ior = self.models[inst.obj_id].ior
+            inst.ior = float(rng.uniform(*ior)) if isinstance(ior, tuple) else float(ior)
 
     def mesh_path(self, obj_id: int) -> str:
         return str(bop.model_path(self.out, obj_id))
@@ -91,14 +103,14 @@ class Renderer:
             out_dir=str(work), K=cam.K, width=cam.width, height=cam.height, screen_depth=s.screen_depth,
             background=str(work / "background.png"), margin=cfg.render.matte.code_margin, world_color=s.world_color,
             world_strength=s.world_strength, lights=s.lights, distractors=s.distractors,
-            objects=[SceneObject(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, ior=self.models[i.obj_id].ior,
+            objects=[SceneObject(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, ior=i.ior,
                                   crease_deg=cfg.render.crease_deg)
                      for i in s.instances],
             rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise, seed=s.background_seed % 65536,
             denoise_quality=cfg.render.denoise_quality or "high", tabletop=s.tabletop)
         views = [MatteView(mesh_path=self.mesh_path(i.obj_id), R=i.R, t=i.t, K=cam.K, width=cam.width,
                            height=cam.height, out_dir=str(work / f"matte_{k}"), screen_depth=s.screen_depth,
-                           ior=self.models[i.obj_id].ior, recipe=cfg.render.matte,
+                           ior=i.ior, recipe=cfg.render.matte,
                            crease_deg=cfg.render.crease_deg)
                  for k, i in enumerate(s.instances)]
         return image, views
@@ -178,7 +190,7 @@ class Renderer:
         gt = {"cam_R_m2c": [float(x) for x in np.ravel(inst.R)], "cam_t_m2c": [float(x) for x in inst.t],
               "obj_id": int(inst.obj_id)}
         info = gt_info(mask, visib, idx > 0, *amodal_extent(mask, K, inst.R, inst.t, m.mesh))
-        rfa = rfa_entry(inst.obj_id, s.screen_depth, m.ior, man, matte, cfg.render.matte, blender,
+        rfa = rfa_entry(inst.obj_id, s.screen_depth, inst.ior, man, matte, cfg.render.matte, blender,
                         rgb_samples=cfg.render.rgb_samples, denoise=cfg.render.denoise,
                         denoise_quality=cfg.render.denoise_quality or "high", crease_deg=cfg.render.crease_deg,
                         device=self.device)
@@ -237,13 +249,27 @@ def _drop_unset(v):
     return v
 
 
+# scene keys only tabletop scenes read, and what a tabletop fingerprint without a key meant (issue 29's room:
+# before walls, floor and textures had these defaults, a dataset rendered then had none of them)
+TABLETOP_ONLY = ("table_half_mm", "drop_area_mm", "roll_deg", "sky_strength", "sun_elevation_deg", "area_lights",
+                 "walls", "floor", "textures", "table_textures_dir", "distractors_dir", "hdri_dir", "hdri_strength")
+TABLETOP_BEFORE = {"walls": False, "floor": False, "textures": "plain"}
+
+
 def _comparable(fingerprint: dict) -> dict:
     """A fingerprint without unset keys and without scene/render keys at their defaults: a key added later (whose
     default keeps the old behaviour) is missing from earlier datasets' fingerprints and must not refuse --resume.
-    A default that changed still refuses: the old fingerprint holds the old value."""
+    A default that changed still refuses: the old fingerprint holds the old value (or, missing, TABLETOP_BEFORE's).
+    Screen scenes leave out the keys only tabletops read."""
     from ..config import RenderConfig, SceneConfig
 
     fp = _drop_unset(fingerprint)
+    scene = fp.get("scene")
+    if isinstance(scene, dict):
+        if scene.get("kind", "screen") != "tabletop":   # keys a screen scene never reads
+            fp["scene"] = scene = {k: v for k, v in scene.items() if k not in TABLETOP_ONLY}
+        else:
+            fp["scene"] = scene = {**TABLETOP_BEFORE, **scene}
     for name, defaults in (("scene", dataclasses.asdict(SceneConfig())), ("render", RenderConfig().to_dict())):
         default = _drop_unset(json.loads(json.dumps(defaults)))
         if isinstance(fp.get(name), dict):

@@ -11,6 +11,7 @@ class Instance:
     obj_id: int
     R: list           # 3x3 row-major lists (JSON-ready)
     t: list           # mm
+    ior: float | None = None   # this instance's glass (render.ior's draw when a range); None: its object's
 
 
 @dataclass
@@ -82,6 +83,12 @@ class Tabletop:
     hdri: str = ""                    # an environment map instead of the sky
     hdri_rotation_deg: float = 0.0    # about the table's up
     hdri_strength: float = 1.0
+    floor: bool = False               # a floor plane FLOOR_BELOW_MM under the table top, to the horizon
+    # scene.textures bank (scenes/textures.py dicts): the table's, the walls' and the floor's looks; {} keeps the
+    # procedural table (colors), the walls' one colour and a grey floor
+    table_look: dict = field(default_factory=dict)
+    wall_look: dict = field(default_factory=dict)
+    floor_look: dict = field(default_factory=dict)
 
 
 @dataclass

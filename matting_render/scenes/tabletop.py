@@ -273,5 +273,24 @@ def _place_camera(cfg, d: _Drop, assets: dict):
                      sun_elevation_deg=float(rng.uniform(*sc.sun_elevation_deg)),
                      sun_azimuth_deg=float(rng.uniform(0, 360)), sky_strength=float(rng.uniform(*sc.sky_strength)),
                      area_lights=lights, **_table_assets(sc, rng, assets))
-    return Scene(int(d.im_id), instances, dis, screen, background_seed=int(rng.integers(2 ** 31)), tabletop=table,
-                 kind="tabletop", keeps_rgb=True)
+    seed = int(rng.integers(2 ** 31))
+    table = dataclasses.replace(table, **_surroundings(sc, rng, table))   # drawn last: earlier draws unchanged
+    return Scene(int(d.im_id), instances, dis, screen, background_seed=seed, tabletop=table, kind="tabletop",
+                 keeps_rgb=True)
+
+
+def _surroundings(sc, rng: np.random.Generator, table) -> dict:
+    """The floor and, with scene.textures bank, the looks of the table (unless a photo folder gave it one),
+    walls and floor (scenes/textures.py)."""
+    from .textures import bank_photos, draw_texture
+
+    out = {"floor": bool(sc.floor)}
+    if sc.textures == "bank":
+        photos = bank_photos()
+        if not table.texture:
+            out["table_look"] = draw_texture(rng, photos)
+        if table.walls:
+            out["wall_look"] = draw_texture(rng, photos, scale_mm=(300.0, 1500.0))
+        if sc.floor:
+            out["floor_look"] = draw_texture(rng, photos, scale_mm=(300.0, 1500.0))
+    return out
