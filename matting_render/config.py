@@ -94,6 +94,12 @@ class RenderConfig:
     light_count: tuple[int, int] = (1, 3)
     world_strength: tuple[float, float] = (0.2, 1.0)
     crease_deg: float = CREASE_DEG            # shading normals: smooth up to this dihedral angle, split beyond
+    # what a real camera does to the RGB only, drawn per image (dataset/sensor.py); the defaults are off
+    exposure_ev: tuple[float, float] = (0.0, 0.0)
+    white_balance: tuple[float, float] = (0.0, 0.0)   # spread of the per-channel gains 1 +- s
+    blur_px: tuple[float, float] = (0.0, 0.0)         # Gaussian sigma
+    noise: tuple[float, float] = (0.0, 0.0)           # Gaussian sigma in 8-bit levels / 255
+    jpeg_quality: tuple[int, int] | None = None       # through JPEG at a quality drawn here; None: never
 
     def to_dict(self) -> dict:
         """The `render:` section as the YAML has it: the recipe's keys flat, in place of `matte`."""
@@ -267,7 +273,12 @@ def _parse_render(P: Path, data) -> RenderConfig:
         "denoise_quality": lambda w, v: None if v is None else choice(P, w, v, ("high", "balanced", "fast")),
         "light_count": lambda w, v: number_range(P, w, v, int, 0),
         "world_strength": lambda w, v: number_range(P, w, v, float, 0.0),
-        "crease_deg": lambda w, v: number(P, w, v, float, 0.0, 180.0)})
+        "crease_deg": lambda w, v: number(P, w, v, float, 0.0, 180.0),
+        "exposure_ev": lambda w, v: number_range(P, w, v, float, -10.0),
+        "white_balance": lambda w, v: _fraction_range(P, w, v),
+        "blur_px": lambda w, v: number_range(P, w, v, float, 0.0),
+        "noise": lambda w, v: _fraction_range(P, w, v),
+        "jpeg_quality": lambda w, v: None if v is None else _quality_range(P, w, v)})
     render = dataclasses.replace(render, matte=matte)
     if render.backgrounds == "dir":
         if not render.backgrounds_dir:
@@ -275,6 +286,20 @@ def _parse_render(P: Path, data) -> RenderConfig:
         d = _existing_dir(P, render.backgrounds_dir, "render.backgrounds_dir is not a folder")
         render = dataclasses.replace(render, backgrounds_dir=str(d))
     return render
+
+
+def _fraction_range(P, where: str, v) -> tuple:
+    lo, hi = number_range(P, where, v, float, 0.0)
+    if hi > 1.0:
+        raise err(P, where, f"max {hi} > 1")
+    return lo, hi
+
+
+def _quality_range(P, where: str, v) -> tuple:
+    lo, hi = number_range(P, where, v, int, 1)
+    if hi > 100:
+        raise err(P, where, f"max {hi} > 100 (JPEG quality is 1-100)")
+    return lo, hi
 
 
 def parse_render_section(source, data) -> RenderConfig:

@@ -64,8 +64,10 @@ class Passes:
     """What the map writers read (maps.MAPS): one image's raw.npz from render_scene.py and, for instance k, its
     pose and matte frame folder; the matte is decoded once, on first use."""
 
-    def __init__(self, raw: dict, k: int | None = None, R=None, t=None, frames: Path | None = None):
+    def __init__(self, raw: dict, k: int | None = None, R=None, t=None, frames: Path | None = None,
+                 effects=None, effects_seed=None):
         self.raw, self.k, self.R, self.t, self.frames = raw, k, R, t, frames
+        self.effects, self.effects_seed = effects, effects_seed   # sensor.SensorEffects of the RGB (None: none)
 
     @cached_property
     def amodal(self) -> tuple[np.ndarray, np.ndarray]:
@@ -85,7 +87,10 @@ class Passes:
 # The writers of maps.MAPS, writer(path, passes), each named in its row.
 def write_rgb(path, p: Passes) -> None:
     from ..io import write_png
-    write_png(path, (np.clip(p.raw["rgb"], 0, 1) * 255 + 0.5).astype(np.uint8))
+    from .sensor import apply_effects
+
+    rgb = (np.clip(p.raw["rgb"], 0, 1) * 255 + 0.5).astype(np.uint8)
+    write_png(path, rgb if p.effects is None else apply_effects(rgb, p.effects, p.effects_seed))
 
 
 def write_depth(path, p: Passes) -> None:

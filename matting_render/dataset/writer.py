@@ -27,6 +27,7 @@ from ..render.devices import choose_device
 from ..render.jobs import DEFAULT_WORKERS
 from .coco import write_split_coco
 from .instance_files import Passes, amodal_extent, gt_info, rfa_entry, write_maps
+from .sensor import EFFECTS_STREAM, draw_effects
 from .work import (
     SCENE_ID,
     FolderBusy,
@@ -157,8 +158,10 @@ class Renderer:
         t0 = time.perf_counter()
         d = scene_dir(self.out, task.split)
         raw = dict(np.load(work / "raw.npz"))
+        seed = self.cfg.splits[task.split].seed
+        fx = draw_effects(self.cfg.render, seed, task.im_id)     # the RGB's camera effects; the GT stays exact
         write_maps([m for m in RENDERED if not m.per_instance], lambda m: bop.map_path(d, m.name, task.im_id),
-                   Passes(raw))
+                   Passes(raw, effects=fx, effects_seed=[int(seed), int(task.im_id), EFFECTS_STREAM + 1]))
         gt, info, rfa = [], [], []
         for k, inst in enumerate(s.instances):
             entries = self.write_instance(d, task.im_id, k, inst, raw, work / f"matte_{k}", s, blender)
@@ -167,6 +170,8 @@ class Renderer:
         cam = self.cfg.camera
         record = {"im_id": task.im_id, "scene_gt": gt, "scene_gt_info": info, "scene_rfa": rfa,
                   "scene_camera": {"cam_K": [float(x) for x in np.ravel(cam.K)], "depth_scale": bop.DEPTH_SCALE}}
+        if fx.active:
+            record["scene_camera"]["rgb_effects"] = fx.record()
         if gpu is not None:   # several GPUs: the one this image's Blender process had (jobs.worker_gpu)
             record["gpu"] = gpu
         write_json(part_path(self.out, task), record, indent=None)  # last: marks the image done
