@@ -233,8 +233,12 @@ class CsvLog:
     def write(self, row: dict) -> None:
         if self._writer is None:
             new = not self.append or not self.path.is_file()
+            fields = list(row)
+            if not new:   # a resumed run's first row may lack columns (gradient shares): the file's header rules
+                with open(self.path, newline="") as f:
+                    fields = next(csv.reader(f), None) or fields
             self._fh = open(self.path, "w" if new else "a", newline="")  # closed by close()
-            self._writer = csv.DictWriter(self._fh, fieldnames=list(row), extrasaction="ignore", restval="")
+            self._writer = csv.DictWriter(self._fh, fieldnames=fields, extrasaction="ignore", restval="")
             if new:
                 self._writer.writeheader()
         self._writer.writerow(row)

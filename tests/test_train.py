@@ -333,14 +333,17 @@ def test_stop_at_then_resume_equals_the_uninterrupted_run_and_logs_gradient_shar
     cfg = load_config(CONFIG, sets)
     cfg.train.iterations, cfg.train.device = 6, "cpu"
     train(root, ["1"], cfg, tmp_path / "whole", progress=False)
-    assert train(root, ["1"], cfg, tmp_path / "stopped", progress=False, stop_at=4)["iteration"] == 4
-    assert torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)["iteration"] == 4
+    # stopped at 3: the resumed sitting's first row (4) has no gradient shares, its next (6) has
+    assert train(root, ["1"], cfg, tmp_path / "stopped", progress=False, stop_at=3)["iteration"] == 3
+    assert torch.load(tmp_path / "stopped" / "last.pt", weights_only=True)["iteration"] == 3
     train(root, ["1"], cfg, tmp_path / "stopped", resume=True, progress=False)
     rows = _same_run(tmp_path / "whole", tmp_path / "stopped")
     assert [r["iteration"] for r in rows[1]] == ["1", "2", "3", "4", "6"]   # no row for the stop or the restart
     shares = {int(r["iteration"]): {k: float(v) for k, v in r.items() if k.startswith("gshare_") and v}
               for r in rows[0]}
     assert sorted(i for i, s in shares.items() if s) == [1, 3, 6]
+    assert [{k: v for k, v in r.items() if k.startswith("gshare_")} for r in rows[1]] == [
+        {k: v for k, v in r.items() if k.startswith("gshare_")} for r in rows[0]]   # the resumed run's too
     assert {"gshare_rot", "gshare_flow", "gshare_mask"} <= set(shares[1])
     assert all(abs(sum(s.values()) - 1) < 1e-6 for s in shares.values() if s)
     detached = load_config(CONFIG, sets + ["model.pnp_detach=true", "train.pnp_gt_iters=0"])
