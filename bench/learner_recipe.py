@@ -218,16 +218,24 @@ def run_folder(arm: str, h: str) -> Path:
     return out
 
 
+STUDIED = sorted({k for _, sets in ARMS.values() for k in sets} - set(CONTROL_SETS) | {"loss.rot"})
+
+
 def twin_record(arm: str, stage: int, pack_hash: str) -> dict | None:
-    """Another arm's record at `stage` trained with exactly this arm's resolved config, as this arm's, or None."""
+    """Another arm's record at `stage` trained with this arm's resolved config, as this arm's, or None: every
+    studied key present in the record and equal (a record older than a key trained at that key's old default,
+    so a missing one is a difference), every other key both have equal."""
     from reflow6d.train import config_changes
 
+    mine = resolved(arm)
     for r in read_ledger()["records"]:
-        if (r["arm"] in (arm, "control") or r["iterations"] != stage or r["pack"] != pack_hash
-                or record_config(r) is None):
+        theirs = record_config(r) if r["arm"] not in (arm, "control") else None
+        if theirs is None or r["iterations"] != stage or r["pack"] != pack_hash:
             continue
-        mine, theirs = resolved(arm), record_config(r)
-        if config_changes(theirs, mine) is None and config_changes(mine, theirs) is None:
+        studied = all(k.split(".")[1] in theirs.get(k.split(".")[0], {})
+                      and theirs[k.split(".")[0]][k.split(".")[1]] == mine[k.split(".")[0]][k.split(".")[1]]
+                      for k in STUDIED)
+        if studied and config_changes(theirs, mine) is None:
             return dict(r, arm=arm, twin_of=r["arm"])
     return None
 
