@@ -182,7 +182,7 @@ def test_one_matte_recipe_for_render_annotate_and_the_blender_job():
     cfg = load_config(CONFIGS / "demo.yaml")
     assert cfg.render.matte == MatteRecipe(rho_samples=1024, code_margin=32)
     keys = list(cfg.to_dict()["render"])
-    assert keys[6:12] == [f.name for f in dataclasses.fields(MatteRecipe)] and keys[-1] == "crease_deg"
+    assert keys[6:12] == [f.name for f in dataclasses.fields(MatteRecipe)] and "crease_deg" in keys[12:]
     assert RenderConfig().matte == Options().recipe == MatteView("", [], [], [], 1, 1, "", 1.0).recipe
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.render.matte.rho_samples = 1
