@@ -380,8 +380,8 @@ def plot(recs: list, arms: list, out_png: Path) -> None:
     series = []
     for a in arms:
         rs = sorted((r for r in recs if r["arm"] == a), key=lambda r: r["iterations"])
-        series.append(Series(a, [r["iterations"] for r in rs], [100 * r["AR"] for r in rs],
-                             width=2.0 if a in ("stock", "control") else 1.0))
+        series.append(Series(a, [r["iterations"] for r in rs], [100 * r["AR"] for r in rs], markers=True,
+                             width=2.0 if a in ("stock", "control") else 1.0, dashed=a == "stock"))
     line_plot(out_png, series, ylabel="AR on 200 held-out views", title="learner recipe: AR against iteration")
 
 
