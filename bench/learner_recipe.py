@@ -218,7 +218,7 @@ def run_folder(arm: str, h: str) -> Path:
     return out
 
 
-STUDIED = sorted({k for _, sets in ARMS.values() for k in sets} - set(CONTROL_SETS) | {"loss.rot"})
+STUDIED = sorted({k for arm, (_, sets) in ARMS.items() if arm != "control" for k in sets})   # "section.key"
 
 
 def twin_record(arm: str, stage: int, pack_hash: str) -> dict | None:
@@ -227,15 +227,14 @@ def twin_record(arm: str, stage: int, pack_hash: str) -> dict | None:
     so a missing one is a difference), every other key both have equal."""
     from reflow6d.train import config_changes
 
-    mine = resolved(arm)
+    mine, missing = resolved(arm), object()
+    sections_keys = [k.split(".", 1) for k in STUDIED]
     for r in read_ledger()["records"]:
         theirs = record_config(r) if r["arm"] not in (arm, "control") else None
         if theirs is None or r["iterations"] != stage or r["pack"] != pack_hash:
             continue
-        studied = all(k.split(".")[1] in theirs.get(k.split(".")[0], {})
-                      and theirs[k.split(".")[0]][k.split(".")[1]] == mine[k.split(".")[0]][k.split(".")[1]]
-                      for k in STUDIED)
-        if studied and config_changes(theirs, mine) is None:
+        if (all(theirs.get(sec, {}).get(key, missing) == mine[sec][key] for sec, key in sections_keys)
+                and config_changes(theirs, mine) is None):
             return dict(r, arm=arm, twin_of=r["arm"])
     return None
 

@@ -64,24 +64,28 @@ def annotation(inst: bop.Instance, ann_id: int) -> dict | None:
             "height": inst.height, "ignore": bool(inst.visib_fract < IGNORE_BELOW)}
 
 
-def scene_coco(root, scene: bop.Scene) -> dict:
-    """The COCO file of one scene (every image of scene_gt.json, every instance with a visible pixel)."""
-    insts = bop.scene_instances(root, scene)
+def categories(root) -> list[dict]:
+    """Every obj_id of models_info with its objects.yaml name: the same list in every scene's file."""
+    names = bop.object_names(root)
+    return [{"id": o, "name": names.get(o, str(o)), "supercategory": "object"}
+            for o in sorted(bop.read_models_info(root))]
+
+
+def scene_coco(root, scene: bop.Scene, insts: list[bop.Instance], cats: list[dict]) -> dict:
+    """The COCO file of one scene from its instances (bop.scene_instances): every image of scene_gt.json, every
+    instance with a visible pixel."""
     width, height = bop.image_size(root, scene)
-    images = {im_id: {"id": int(im_id), "width": width, "height": height,
-                      "file_name": os.path.relpath(bop.image_path(scene.dir, "rgb", im_id), scene.dir)}
-              for im_id in sorted(scene.gt)}
+    images = [{"id": int(im_id), "width": width, "height": height,
+               "file_name": os.path.relpath(bop.image_path(scene.dir, "rgb", im_id), scene.dir)}
+              for im_id in sorted(scene.gt)]
     anns = []
     for inst in insts:
         a = annotation(inst, len(anns) + 1)
         if a is not None:
             anns.append(a)
-    names = bop.object_names(root)
-    cats = [{"id": o, "name": names.get(o, str(o)), "supercategory": "object"}
-            for o in sorted(bop.read_models_info(root))]
     return {"info": {"description": f"{scene.split}/{scene.scene_id:06d}", "contributor": WRITER,
                      "url": "https://github.com/thodan/bop_toolkit (format)", "version": "1.0"},
-            "licenses": [], "categories": cats, "images": list(images.values()), "annotations": anns}
+            "licenses": [], "categories": cats, "images": images, "annotations": anns}
 
 
 def written_by_us(path: Path) -> bool:
@@ -94,19 +98,22 @@ def written_by_us(path: Path) -> bool:
         return False
 
 
-def has_masks(root, scene: bop.Scene) -> bool:
-    """Every instance of the scene has a mask_visib/ file and an amodal mask: what the COCO file needs."""
-    return all(i.path("mask_visib").is_file() and amodal_kind(i) for i in bop.scene_instances(root, scene))
+def has_masks(insts: list[bop.Instance]) -> bool:
+    """Every instance has a mask_visib/ file and an amodal mask: what the COCO file needs."""
+    return all(i.path("mask_visib").is_file() and amodal_kind(i) for i in insts)
 
 
 def write_split_coco(root, split: str, own_only: bool = False) -> int:
     """scene_gt_coco.json in every scene of `split`; `own_only` (annotate, on someone's dataset): skip scenes whose
     file another tool wrote or whose masks are not all there. Returns the number of files written."""
-    n = 0
+    n, cats = 0, categories(root)
     for scene in bop.read_split(root, split).values():
         path = scene.dir / COCO_FILE
-        if own_only and not (written_by_us(path) and has_masks(root, scene)):
+        if own_only and not written_by_us(path):
             continue
-        write_json(path, scene_coco(root, scene), indent=None)
+        insts = bop.scene_instances(root, scene)
+        if own_only and not has_masks(insts):
+            continue
+        write_json(path, scene_coco(root, scene, insts, cats), indent=None)
         n += 1
     return n
